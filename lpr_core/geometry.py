@@ -1,0 +1,69 @@
+"""Rigid-transform helpers and the TUM trajectory format (stamp x y z qx qy qz qw)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lpr_core.errors import FileFormatError
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """4x4 homogeneous transform from a 3x3 rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def yaw_pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
+    """4x4 transform at (x, y, z) turned by yaw (radians) about +z."""
+    return make_pose(Rotation.from_euler("z", yaw).as_matrix(), np.array([x, y, z]))
+
+
+def pose_yaw(T: np.ndarray) -> float:
+    """Heading (radians) of a 4x4 transform's x axis in the xy plane."""
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Angle(s) wrapped into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def poses_to_tum(stamps_ns: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """N stamps + N 4x4 poses -> N x 8 rows (stamp_s x y z qx qy qz qw)."""
+    quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x y z w
+    return np.column_stack([np.asarray(stamps_ns, dtype=np.float64) * 1e-9, poses[:, :3, 3], quat])
+
+
+def write_tum(path: str | Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
+    """Write a TUM trajectory atomically (temporary file, then rename)."""
+    path = Path(path)
+    rows = poses_to_tum(stamps_ns, poses)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        for row in rows:
+            f.write(f"{row[0]:.9f} " + " ".join(f"{v:.9g}" for v in row[1:]) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory -> (stamps_ns int64 [N], poses [N, 4, 4])."""
+    path = Path(path)
+    try:
+        rows = np.loadtxt(path, comments="#", ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise FileFormatError(f"{path}: not a TUM trajectory ({exc})") from exc
+    if rows.shape[1] != 8:
+        raise FileFormatError(f"{path}: TUM rows need 8 columns (stamp x y z qx qy qz qw), found {rows.shape[1]}")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    poses[:, :3, 3] = rows[:, 1:4]
+    stamps_ns = np.round(rows[:, 0] * 1e9).astype(np.int64)
+    return stamps_ns, poses
