@@ -41,3 +41,60 @@ def revisit_segments(mask: np.ndarray) -> list[tuple[int, int]]:
             segments.append((start, i - 1))
             start = None
     return segments
+
+
+@dataclass(frozen=True)
+class LoopScores:
+    """How reported loop closures compare with ground truth."""
+
+    true_positives: int
+    false_positives: int
+    ignored: int  # matches between tp_radius_m and fp_radius_m
+    revisits: int  # query frames that have a true revisit
+    found_revisits: int  # of those, how many got a true-positive candidate
+
+    @property
+    def precision(self) -> float:
+        reported = self.true_positives + self.false_positives
+        return self.true_positives / reported if reported else float("nan")
+
+    @property
+    def recall(self) -> float:
+        return self.found_revisits / self.revisits if self.revisits else float("nan")
+
+    def text(self) -> str:
+        return (
+            f"{self.true_positives} true / {self.false_positives} false loop closures ({self.ignored} in the 3-20 m band), "
+            f"precision {self.precision:.3f}, recall {self.recall:.3f} ({self.found_revisits} of {self.revisits} revisit frames)"
+        )
+
+
+def score_candidates(
+    pairs_ns: np.ndarray,
+    query_stamps_ns: np.ndarray,
+    gt_stamps_ns: np.ndarray,
+    gt_positions: np.ndarray,
+    protocol: LoopProtocol = LoopProtocol(),
+) -> LoopScores:
+    """Score (query_stamp_ns, match_stamp_ns) pairs against a ground-truth trajectory.
+
+    query_stamps_ns: the stamps of every frame that was queried (the keyframes), for recall: a revisit frame
+    is one with an older ground-truth neighbour within tp_radius_m beyond the exclusion window.
+    """
+    gt_stamps_ns = np.asarray(gt_stamps_ns, dtype=np.int64)
+    order = np.argsort(gt_stamps_ns)
+
+    def position(stamps: np.ndarray) -> np.ndarray:
+        i = np.clip(np.searchsorted(gt_stamps_ns[order], stamps), 1, len(order) - 1)
+        nearer = np.where(np.abs(gt_stamps_ns[order][i - 1] - stamps) <= np.abs(gt_stamps_ns[order][i] - stamps), i - 1, i)
+        return np.asarray(gt_positions)[order][nearer]
+
+    pairs_ns = np.asarray(pairs_ns, dtype=np.int64).reshape(-1, 2)
+    gaps = np.linalg.norm(position(pairs_ns[:, 0]) - position(pairs_ns[:, 1]), axis=1) if len(pairs_ns) else np.zeros(0)
+    tp = gaps < protocol.tp_radius_m
+    fp = gaps > protocol.fp_radius_m
+    query_stamps_ns = np.asarray(query_stamps_ns, dtype=np.int64)
+    revisit = revisit_mask(position(query_stamps_ns), query_stamps_ns, protocol)
+    found = set(pairs_ns[tp, 0].tolist())
+    found_revisits = int(sum(1 for s, r in zip(query_stamps_ns.tolist(), revisit, strict=True) if r and s in found))
+    return LoopScores(int(tp.sum()), int(fp.sum()), int((~tp & ~fp).sum()), int(revisit.sum()), found_revisits)

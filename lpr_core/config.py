@@ -1,0 +1,184 @@
+"""The detector's typed configuration, read from ROS 2 params-files (config/<model>.yaml).
+
+Parameters are flat dotted names, exactly as the node declares them (`exclusion_window_s`,
+`preprocessing.max_range_m`, `scan_context.num_rings`): a params-file's nested mappings flatten to these, and
+`--ros-args -p name:=value` or `lpr replay --params FILE` override them. Per-model defaults, the distance
+threshold among them, live once: in config/<model>.yaml.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from lpr_core.errors import ConfigError
+from lpr_core.preprocess import PreprocessConfig
+
+PACKAGE = "lpr_ros"
+# Parameters of the live node only (queueing, diagnostics): `lpr replay` reads the same files and skips them.
+NODE_PARAMS: dict[str, Any] = {"queue_size": 5, "diagnostics_period_s": 1.0}
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Everything the LoopClosureDetector needs; built from flat parameters by from_params()."""
+
+    model: str = "scan_context"
+    checkpoint: str = ""
+    device: str = "cpu"
+    distance_threshold: float = 0.0  # required: the model's config file gives it
+    exclusion_window_s: float = 30.0  # match only keyframes older than this, in message stamps
+    top_k: int = 1  # at most this many loop candidates per query scan, best first
+    keyframe_every_n: int = 1  # without odometry: every n-th scan is a keyframe
+    keyframe_distance_m: float = 0.0  # with odometry: a keyframe after this much travel (0: use every_n)
+    keyframe_rotation_deg: float = 0.0  # ... or this much rotation (0: off)
+    min_points: int = 100  # a scan with fewer valid points after preprocessing is rejected
+    database_path: str = ""  # load at start, save atomically on shutdown and every autosave period
+    autosave_period_s: float = 60.0  # 0: save on shutdown only
+    preprocessing: PreprocessConfig = field(default_factory=PreprocessConfig)
+    model_params: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> DetectorConfig:
+        """Validate flat parameters (unknown names are refused, not ignored) into a DetectorConfig."""
+        model = str(params.get("model", cls.model))
+        scalars = {f.name: f for f in fields(cls) if f.name not in ("preprocessing", "model_params")}
+        values: dict[str, Any] = {}
+        pre: dict[str, Any] = {}
+        model_params: dict[str, Any] = {}
+        for name, value in params.items():
+            head, _, rest = name.partition(".")
+            if name in NODE_PARAMS:
+                continue
+            if name in scalars:
+                default = getattr(cls, name)
+                try:
+                    values[name] = type(default)(value)
+                except (TypeError, ValueError) as exc:
+                    raise ConfigError(f"parameter {name}: cannot use {value!r} as {type(default).__name__}") from exc
+            elif head == "preprocessing" and rest:
+                pre[rest] = value
+            elif head == model and rest:
+                model_params[rest] = value
+            elif not rest or head not in _other_model_namespaces(model):
+                raise ConfigError(f"unknown parameter {name!r}")
+        config = cls(**values, preprocessing=PreprocessConfig.from_dict(pre), model_params=model_params)
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        from lpr_core.models import model_class
+
+        cls = model_class(self.model)
+        if not self.distance_threshold > 0:
+            raise ConfigError(f"distance_threshold must be positive (got {self.distance_threshold}); "
+                              f"config/{self.model}.yaml gives the model's default")
+        if self.exclusion_window_s < 0:
+            raise ConfigError(f"exclusion_window_s must be >= 0 (got {self.exclusion_window_s})")
+        if self.top_k < 1 or self.keyframe_every_n < 1:
+            raise ConfigError(f"top_k and keyframe_every_n must be >= 1 (got {self.top_k}, {self.keyframe_every_n})")
+        if self.keyframe_distance_m < 0 or self.keyframe_rotation_deg < 0 or self.autosave_period_s < 0:
+            raise ConfigError("keyframe_distance_m, keyframe_rotation_deg and autosave_period_s must be >= 0")
+        if cls.needs_checkpoint and not self.checkpoint:
+            raise ConfigError(f"model {self.model} needs a trained checkpoint: set the checkpoint parameter")
+        if self.checkpoint and not Path(self.checkpoint).is_file():
+            raise ConfigError(f"checkpoint {self.checkpoint!r} does not exist")
+
+
+def _other_model_namespaces(model: str) -> set[str]:
+    """Namespaces of models other than the running one: a shared params file may carry them; they are ignored."""
+    from lpr_core.models import MODELS, PLANNED
+
+    return (set(MODELS) | set(PLANNED)) - {model}
+
+
+def flatten(mapping: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mappings to dotted names: {'a': {'b': 1}} -> {'a.b': 1}."""
+    flat: dict[str, Any] = {}
+    for key, value in mapping.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def read_params_file(path: str | Path) -> dict[str, Any]:
+    """The flat parameters of a ROS 2 params-file (`<node or /**>: ros__parameters: ...`), all node entries merged."""
+    path = Path(path)
+    try:
+        document = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"cannot read params file {path}: {exc.strerror}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"params file {path} is not valid YAML: {exc}") from exc
+    if not isinstance(document, dict):
+        raise ConfigError(f"params file {path}: expected '<node>: ros__parameters: ...' mappings")
+    params: dict[str, Any] = {}
+    for node, entry in document.items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("ros__parameters"), dict):
+            raise ConfigError(f"params file {path}: entry {node!r} has no 'ros__parameters' mapping")
+        params.update(flatten(entry["ros__parameters"]))
+    return params
+
+
+def config_dir() -> Path:
+    """Where config/<model>.yaml live: $LPR_CONFIG_DIR, the source tree's config/ when running from a checkout,
+    else the installed share/lpr_ros/config (ament index, or this Python prefix)."""
+    source_root = Path(__file__).resolve().parents[1]
+    candidates = [Path(os.environ["LPR_CONFIG_DIR"])] if os.environ.get("LPR_CONFIG_DIR") else []
+    if (source_root / "package.xml").is_file():
+        candidates.append(source_root / "config")
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory(PACKAGE)) / "config")
+    except (ImportError, LookupError, OSError, ValueError):  # not installed through ament, or no AMENT_PREFIX_PATH
+        pass
+    candidates.append(Path(sys.prefix) / "share" / PACKAGE / "config")
+    for candidate in candidates:
+        if candidate.is_dir():
+            return candidate
+    raise ConfigError(f"no lpr_ros config directory found (looked in {', '.join(map(str, candidates))})")
+
+
+def model_defaults(model: str) -> dict[str, Any]:
+    """The flat parameters of config/<model>.yaml: the defaults every run of that model starts from."""
+    path = config_dir() / f"{model}.yaml"
+    if not path.is_file():
+        from lpr_core.models import model_class
+
+        model_class(model)  # an unknown or unbuilt model gets that message
+        raise ConfigError(f"model {model!r} has no parameter file {path}")
+    return read_params_file(path)
+
+
+def resolve_params(overrides: dict[str, Any]) -> dict[str, Any]:
+    """Model defaults (config/<model>.yaml of the model the overrides name) updated with the overrides."""
+    model = str(overrides.get("model", DetectorConfig.model))
+    return {**model_defaults(model), **overrides}
+
+
+def load_detector_config(
+    params_file: str | Path | None = None, model: str | None = None, overrides: list[str] | dict[str, Any] | None = None
+) -> DetectorConfig:
+    """The configuration `lpr` commands run with: config/<model>.yaml, then a params-file, then `--model`, then
+    NAME=VALUE overrides (values parsed as YAML scalars, as `--ros-args -p` does)."""
+    params: dict[str, Any] = read_params_file(params_file) if params_file else {}
+    if model:
+        params["model"] = model
+    if isinstance(overrides, dict):
+        params.update(overrides)
+    else:
+        for item in overrides or []:
+            name, sep, value = item.partition("=")
+            if not sep or not name:
+                raise ConfigError(f"override {item!r} is not NAME=VALUE")
+            params[name.strip()] = yaml.safe_load(value)
+    return DetectorConfig.from_params(resolve_params(params))

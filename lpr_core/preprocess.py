@@ -1,0 +1,194 @@
+"""Scan preprocessing: range crop -> ground removal -> voxel grid -> fixed-size sampling -> normalisation.
+
+Each step is switched and sized per model (config/<model>.yaml, `preprocessing.*`). Randomness (RANSAC, random
+sampling) is seeded from the config seed and the scan stamp, so the same scan always gives the same points,
+whatever order scans arrive in: a bag replayed offline gives what the live node computed.
+
+Cost at 10 Hz: open3d's RANSAC costs ~4x more on a raw 125k-point scan than on a 0.2 m voxel-grid copy, so the
+plane is fitted on a voxel-grid copy and then applied to every point.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, replace
+from typing import Literal
+
+import numpy as np
+
+from lpr_core.errors import ConfigError
+from lpr_core.scan import CameraFrame, Scan
+
+GroundRemoval = Literal["none", "ransac", "band"]
+Sampling = Literal["none", "random", "fps"]
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """What the preprocessor does, per model. Distances in metres; 0 switches a size-based step off."""
+
+    min_range_m: float = 0.0
+    max_range_m: float = 80.0
+    ground_removal: GroundRemoval = "none"
+    ground_distance_m: float = 0.2  # RANSAC inlier tolerance (the PointNetVLAD protocol uses 0.5)
+    ground_iterations: int = 100
+    ground_fit_voxel_m: float = 0.2  # the plane is fitted on this voxel grid, then applied to all points
+    ground_band_m: float = 0.3  # fallback when no plane fits: drop points this close above the sensor's ground
+    sensor_height_m: float = 1.73  # height of the LiDAR above the ground (for the fallback band)
+    ground_max_tilt_deg: float = 20.0  # a fitted plane steeper than this is not the ground
+    voxel_size_m: float = 0.0
+    sampling: Sampling = "none"
+    num_points: int = 4096  # exactly this many points after sampling (raw-scan models: random with 20000)
+    normalize: bool = False  # centre on the centroid and scale by max_range_m (or more, if needed) into [-1, 1]
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.max_range_m <= self.min_range_m or self.max_range_m <= 0:
+            raise ConfigError(f"preprocessing.max_range_m ({self.max_range_m}) must exceed min_range_m ({self.min_range_m})")
+        if self.ground_removal not in ("none", "ransac", "band"):
+            raise ConfigError(f"preprocessing.ground_removal must be none, ransac or band, not {self.ground_removal!r}")
+        if self.sampling not in ("none", "random", "fps"):
+            raise ConfigError(f"preprocessing.sampling must be none, random or fps, not {self.sampling!r}")
+        if self.sampling != "none" and self.num_points <= 0:
+            raise ConfigError(f"preprocessing.num_points must be positive with sampling {self.sampling!r}")
+        if self.voxel_size_m < 0 or self.ground_fit_voxel_m < 0:
+            raise ConfigError("preprocessing voxel sizes must be >= 0")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, object]) -> PreprocessConfig:
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"unknown preprocessing parameter(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        defaults = cls()
+        typed = {k: type(getattr(defaults, k))(v) for k, v in values.items()}
+        return replace(defaults, **typed)
+
+    def digest(self) -> str:
+        """A short hash of every setting: databases and checkpoints record it to refuse mixing preprocessings."""
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class PreparedScan:
+    """A scan ready for a model: points (N x 3 float32; normalised when the config says so), matching
+    intensity, the source stamp, and the camera frame when the scan carried one."""
+
+    points: np.ndarray
+    intensity: np.ndarray | None
+    stamp_ns: int
+    camera: CameraFrame | None = None
+    # points before normalisation are `points * scale + offset` (models that project into the camera need metres)
+    scale: float = 1.0
+    offset: np.ndarray | None = None
+
+
+class Preprocessor:
+    """Turns a Scan into a PreparedScan according to a PreprocessConfig."""
+
+    def __init__(self, config: PreprocessConfig) -> None:
+        self.config = config
+
+    def __call__(self, scan: Scan) -> PreparedScan:
+        c = self.config
+        rng = np.random.default_rng([c.seed, scan.stamp_ns & 0xFFFFFFFF, scan.stamp_ns >> 32])
+        points = np.asarray(scan.points, dtype=np.float32)
+        intensity = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float32)
+
+        keep = crop_mask(points, c.min_range_m, c.max_range_m)
+        if c.ground_removal != "none":
+            keep[keep] = ~ground_mask(points[keep], c, rng)
+        points = points[keep]
+        intensity = None if intensity is None else intensity[keep]
+
+        if c.voxel_size_m > 0:
+            points, intensity = voxel_downsample(points, intensity, c.voxel_size_m)
+        if c.sampling != "none":
+            index = sample_indices(points, c.sampling, c.num_points, rng)
+            points = points[index]
+            intensity = None if intensity is None else intensity[index]
+
+        scale, offset = 1.0, None
+        if c.normalize:
+            offset = points.mean(axis=0) if len(points) else np.zeros(3, np.float32)
+            centred = points - offset
+            # the crop range, or more when centring pushed a point beyond it: [-1, 1] without clipping
+            scale = max(c.max_range_m, float(np.abs(centred).max(initial=0.0)))
+            points = centred / scale
+        return PreparedScan(points.astype(np.float32, copy=False), intensity, scan.stamp_ns, scan.camera, scale, offset)
+
+
+def crop_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Points whose horizontal range lies in [min_range, max_range)."""
+    r2 = points[:, 0] * points[:, 0] + points[:, 1] * points[:, 1]
+    return (r2 >= min_range * min_range) & (r2 < max_range * max_range)
+
+
+def ground_mask(points: np.ndarray, config: PreprocessConfig, rng: np.random.Generator) -> np.ndarray:
+    """True for ground points: a RANSAC plane (open3d segment_plane on a voxel-grid copy), near-horizontal,
+    applied to all points; when no such plane fits, the height band just above the sensor's ground level."""
+    import open3d as o3d
+
+    band = points[:, 2] < -config.sensor_height_m + config.ground_band_m
+    if config.ground_removal == "band" or len(points) < 3:
+        return band
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    if config.ground_fit_voxel_m > 0:
+        cloud = cloud.voxel_down_sample(config.ground_fit_voxel_m)
+    if len(cloud.points) < 3:
+        return band
+    o3d.utility.random.seed(int(rng.integers(0, 2**31 - 1)))
+    plane, inliers = cloud.segment_plane(config.ground_distance_m, 3, config.ground_iterations)
+    normal = np.asarray(plane[:3], dtype=np.float64)
+    norm = np.linalg.norm(normal)
+    tilt_ok = norm > 0 and abs(normal[2]) / norm >= np.cos(np.radians(config.ground_max_tilt_deg))
+    if not tilt_ok or len(inliers) < 0.05 * len(cloud.points):
+        return band
+    distance = (points.astype(np.float64) @ normal + plane[3]) / norm
+    return np.abs(distance) < config.ground_distance_m
+
+
+def voxel_downsample(points: np.ndarray, intensity: np.ndarray | None, voxel: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """One point per occupied voxel: the centroid of its points (and the mean intensity)."""
+    if len(points) == 0:
+        return points, intensity
+    cells = np.floor(points / voxel).astype(np.int64)
+    cells -= cells.min(axis=0)
+    extent = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]  # one int64 per cell: a 1-D unique is fast
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3), dtype=np.float64)
+    np.add.at(sums, inverse, points)
+    out = (sums / counts[:, None]).astype(np.float32)
+    if intensity is None:
+        return out, None
+    isum = np.bincount(inverse, weights=intensity, minlength=len(counts))
+    return out, (isum / counts).astype(np.float32)
+
+
+def sample_indices(points: np.ndarray, mode: Sampling, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices giving exactly n points: random drop or top-up by repeating points (for raw scans: subsample or
+    pad to e.g. 20000), or farthest point sampling (run it after a voxel grid: it is O(n x points)).
+    An empty input gives no indices."""
+    count = len(points)
+    if count == 0:
+        return np.zeros(0, dtype=np.int64)
+    if mode == "fps":
+        if count <= n:
+            return np.concatenate([np.arange(count), rng.integers(0, count, n - count)])
+        return farthest_point_sampling(points, n, int(rng.integers(0, count)))
+    if count >= n:
+        return np.sort(rng.choice(count, n, replace=False))
+    return np.concatenate([np.arange(count), rng.integers(0, count, n - count)])
+
+
+def farthest_point_sampling(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Greedy farthest point sampling: n indices, each the point farthest from those already chosen."""
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = start
+    dist = np.sum((points - points[start]) ** 2, axis=1)
+    for i in range(1, n):
+        chosen[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.sum((points - points[chosen[i]]) ** 2, axis=1))
+    return chosen

@@ -1,0 +1,1 @@
+"""Subcommands of `lpr`, one module each (see lpr_ros/cli.py)."""

@@ -1,0 +1,67 @@
+"""Parameters: config/<model>.yaml defaults, params-file and override precedence, validation messages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from lpr_core.config import DetectorConfig, load_detector_config, model_defaults, read_params_file
+from lpr_core.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_model_defaults_come_from_the_models_params_file():
+    params = model_defaults("scan_context")
+    assert params["model"] == "scan_context"
+    assert params["distance_threshold"] == pytest.approx(0.13)
+    assert params["preprocessing.max_range_m"] == pytest.approx(80.0)
+    assert params["scan_context.num_rings"] == 20
+
+
+def test_params_file_and_overrides_take_precedence_in_order(tmp_path):
+    params_file = tmp_path / "mine.yaml"
+    params_file.write_text("loop_closure_node:\n  ros__parameters:\n    exclusion_window_s: 15.0\n"
+                           "    distance_threshold: 0.2\n    preprocessing:\n      max_range_m: 60.0\n")
+    config = load_detector_config(params_file, overrides=["distance_threshold=0.1", "scan_context.num_sectors=120"])
+    assert config.exclusion_window_s == 15.0
+    assert config.distance_threshold == 0.1
+    assert config.preprocessing.max_range_m == 60.0
+    assert config.model_params["num_sectors"] == 120
+    assert config.top_k == 1  # untouched: the model's default
+
+
+def test_the_shipped_params_file_loads_as_the_node_would(tmp_path):
+    config = DetectorConfig.from_params(read_params_file(REPO / "config" / "scan_context.yaml"))
+    assert config.model == "scan_context" and config.exclusion_window_s == 30.0
+
+
+def test_node_only_parameters_are_accepted_by_replay():
+    config = load_detector_config(overrides={"queue_size": 3, "diagnostics_period_s": 2.0})
+    assert config.model == "scan_context"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"model": "no_such_model"}, "unknown model 'no_such_model'"),
+        ({"model": "fgf_net"}, "not implemented yet"),
+        ({"distance_threshold": 0.0}, "distance_threshold must be positive"),
+        ({"distance_threshold": -1}, "distance_threshold must be positive"),
+        ({"checkpoint": "/nonexistent/weights.pt"}, "checkpoint '/nonexistent/weights.pt' does not exist"),
+        ({"exclusion_window": 15}, "unknown parameter 'exclusion_window'"),
+        ({"preprocessing.voxel": 0.2}, "unknown preprocessing parameter"),
+        ({"top_k": "many"}, "parameter top_k"),
+    ],
+)
+def test_bad_parameters_are_refused_with_a_message_naming_them(overrides, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        load_detector_config(overrides=overrides)
+
+
+def test_a_params_file_without_ros__parameters_is_refused(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model: scan_context\n")
+    with pytest.raises(ConfigError, match="ros__parameters"):
+        read_params_file(bad)
