@@ -14,6 +14,9 @@
     min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
     database_path: ""               # load at start, save atomically on shutdown and every autosave period
     autosave_period_s: 60.0
+    database_index: kdtree          # kdtree: incremental cKDTree + exact tail; scan: exact matrix-vector search
+    queue_size: 5                   # node only: scans waiting for the worker; beyond it the oldest are dropped
+    diagnostics_period_s: 1.0       # node only: /diagnostics rate
     preprocessing:
       min_range_m: 0.0
       max_range_m: 80.0             # also the Scan Context radius

@@ -39,6 +39,7 @@ class DetectorConfig:
     keyframe_rotation_deg: float = 0.0  # ... or this much rotation (0: off)
     min_points: int = 100  # a scan with fewer valid points after preprocessing is rejected
     database_path: str = ""  # load at start, save atomically on shutdown and every autosave period
+    database_index: str = "kdtree"  # kdtree (incremental cKDTree + exact tail) or scan (exact matrix-vector search)
     autosave_period_s: float = 60.0  # 0: save on shutdown only
     preprocessing: PreprocessConfig = field(default_factory=PreprocessConfig)
     model_params: dict[str, Any] = field(default_factory=dict)
@@ -84,6 +85,8 @@ class DetectorConfig:
             raise ConfigError(f"top_k and keyframe_every_n must be >= 1 (got {self.top_k}, {self.keyframe_every_n})")
         if self.keyframe_distance_m < 0 or self.keyframe_rotation_deg < 0 or self.autosave_period_s < 0:
             raise ConfigError("keyframe_distance_m, keyframe_rotation_deg and autosave_period_s must be >= 0")
+        if self.database_index not in ("kdtree", "scan"):
+            raise ConfigError(f"database_index must be kdtree or scan, not {self.database_index!r}")
         if cls.needs_checkpoint and not self.checkpoint:
             raise ConfigError(f"model {self.model} needs a trained checkpoint: set the checkpoint parameter")
         if self.checkpoint and not Path(self.checkpoint).is_file():

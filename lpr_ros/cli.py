@@ -1,4 +1,4 @@
-"""`lpr`: the command-line tools (sim, replay, descriptors, bench). Each subcommand is one module in
+"""`lpr`: the command-line tools (sim, replay, play, descriptors, bench). Each subcommand is one module in
 lpr_ros/commands/ with HELP, add_arguments(parser) and run(args) -> exit code; heavy imports stay inside run()."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import sys
 
 from lpr_core.errors import LprError
 
-COMMANDS = ("sim", "replay", "descriptors", "bench")
+COMMANDS = ("sim", "replay", "play", "descriptors", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

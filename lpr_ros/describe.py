@@ -1,0 +1,99 @@
+"""Descriptors of scan files or a bag, for `lpr descriptors` (offline evaluation and training data)."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from lpr_core.config import DetectorConfig
+from lpr_core.errors import FileFormatError
+from lpr_core.models import build_model
+from lpr_core.preprocess import Preprocessor
+from lpr_core.scan import Scan
+from msg_adapters.readers import read_scan_file
+
+SCAN_SUFFIXES = (".bin", ".pcd")
+
+
+def expand_inputs(inputs: list[str]) -> list[Path]:
+    """Files as given and the scan files inside folders, sorted; a bag directory or .db3/.mcap file stays one input."""
+    paths: list[Path] = []
+    for item in inputs:
+        path = Path(item)
+        if not path.exists():
+            raise FileFormatError(f"input {path} does not exist")
+        if _is_bag(path) or path.is_file():
+            paths.append(path)
+        else:
+            found = sorted(p for p in path.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
+            if not found:
+                raise FileFormatError(f"folder {path} holds no .bin or .pcd files (and is not a ROS 2 bag)")
+            paths.extend(found)
+    return sorted(paths, key=lambda p: str(p))
+
+
+def _is_bag(path: Path) -> bool:
+    return (path.is_dir() and (path / "metadata.yaml").is_file()) or path.suffix in (".db3", ".mcap")
+
+
+def iter_scans(paths: list[Path], topic: str | None = None) -> Iterator[tuple[str, Scan]]:
+    """(row name, Scan) for every scan file, and every PointCloud2 message of any bag, in order."""
+    for path in paths:
+        if _is_bag(path):
+            yield from _bag_scans(path, topic)
+        else:
+            yield str(path), read_scan_file(path)
+
+
+def _bag_scans(path: Path, topic: str | None) -> Iterator[tuple[str, Scan]]:
+    from lpr_ros.replay import POINTCLOUD2, _points_connection, open_bag
+    from msg_adapters.pointcloud2 import pointcloud2_to_scan
+
+    with open_bag(path) as reader:
+        connection = _points_connection(reader.connections, topic, path)
+        for _, _, raw in reader.messages(connections=[connection]):
+            scan = pointcloud2_to_scan(reader.deserialize(raw, POINTCLOUD2))
+            yield f"{path}:{connection.topic}@{scan.stamp_ns}", scan
+
+
+def describe_inputs(inputs: list[str], config: DetectorConfig, topic: str | None = None, batch: int = 16
+                    ) -> tuple[np.ndarray, list[str]]:
+    """N x D float32 descriptors (flattened) of every scan of the inputs, and the row names."""
+    model = build_model(config.model, config.model_params, config.preprocessing, config.device)
+    if config.checkpoint:
+        model.load_checkpoint(config.checkpoint)
+    preprocess = Preprocessor(config.preprocessing)
+    names: list[str] = []
+    rows: list[np.ndarray] = []
+    pending = []
+    for name, scan in iter_scans(expand_inputs(inputs), topic):
+        names.append(name)
+        pending.append(preprocess(scan))
+        if len(pending) >= batch:
+            rows.append(model.describe(pending).reshape(len(pending), -1))
+            pending = []
+    if pending:
+        rows.append(model.describe(pending).reshape(len(pending), -1))
+    if not rows:
+        raise FileFormatError("no scans found in the inputs")
+    return np.concatenate(rows).astype(np.float32), names
+
+
+def write_descriptors(out: str | Path, descriptors: np.ndarray, names: list[str], config: DetectorConfig) -> None:
+    """FILE.npy and FILE.npy.json (model, shape, row names), each written atomically."""
+    out = Path(out)
+    sidecar = {"model": config.model, "checkpoint": config.checkpoint, "rows": names, "shape": list(descriptors.shape),
+               "preprocessing": config.preprocessing.digest()}
+    tmp = out.with_name(f".{out.name}.tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, descriptors)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, out)
+    tmp_json = out.with_name(f".{out.name}.json.tmp")
+    tmp_json.write_text(json.dumps(sidecar, indent=1))
+    os.replace(tmp_json, out.with_name(out.name + ".json"))

@@ -1,0 +1,49 @@
+"""`lpr play`: publish a bag's messages over DDS at their recorded pace (this machine has no `ros2 bag play`).
+
+The stored CDR bytes are handed to rclpy as they are (rclpy.serialization.deserialize_message), so the live node
+receives exactly what was recorded.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+
+from lpr_ros.replay import open_bag
+
+
+def message_type(type_name: str) -> type:
+    package, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)
+
+
+def play_bag(node: Node, bag: str | Path, rate: float = 1.0, topics: list[str] | None = None,
+             on_message: Callable[[str, int], None] | None = None) -> int:
+    """Publish the bag's messages (all topics, or `topics`) from `node`, paced by their recording times divided
+    by `rate` (0: as fast as possible). Returns how many messages were published."""
+    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    with open_bag(bag) as reader:
+        connections = [c for c in reader.connections if topics is None or c.topic in topics]
+        publishers = {c.topic: (node.create_publisher(message_type(c.msgtype), c.topic, reliable), message_type(c.msgtype))
+                      for c in connections}
+        start_wall = time.monotonic()
+        start_bag: int | None = None
+        count = 0
+        for connection, timestamp, raw in reader.messages(connections=connections):
+            start_bag = timestamp if start_bag is None else start_bag
+            if rate > 0:
+                delay = (timestamp - start_bag) * 1e-9 / rate - (time.monotonic() - start_wall)
+                if delay > 0:
+                    time.sleep(delay)
+            publisher, msg_type = publishers[connection.topic]
+            publisher.publish(deserialize_message(raw, msg_type))
+            count += 1
+            if on_message is not None:
+                on_message(connection.topic, timestamp)
+        return count

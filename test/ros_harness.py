@@ -1,0 +1,143 @@
+"""Test harness for the live node: the real loop_closure_node in a subprocess, and an rclpy client in the test
+process that publishes scans and collects what the node publishes, over real DDS (localhost only)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def node_command() -> list[str]:
+    """The installed console script, as users run it (`make` installs it into .venv/bin)."""
+    script = Path(sys.executable).parent / "loop_closure_node"
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "lpr_ros.node"]
+
+
+class NodeProcess:
+    """`loop_closure_node --ros-args ...` as a user runs it; output captured to a log file."""
+
+    def __init__(self, ros_args: list[str], log_path: Path) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
+        command = [*node_command(), "--ros-args", *ros_args]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "RCUTILS_COLORIZED_OUTPUT": "0"}
+        self.proc = subprocess.Popen(command, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
+
+    def output(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text()
+
+    def wait_for_output(self, text: str, timeout: float = 60.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.output():
+                return True
+            if self.proc.poll() is not None:
+                return text in self.output()
+            time.sleep(0.1)
+        return False
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 60.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+    def rss_mb(self) -> float:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        return float("nan")
+
+
+def run_node_to_exit(ros_args: list[str], timeout: float = 60.0) -> subprocess.CompletedProcess:
+    command = [*node_command(), "--ros-args", *ros_args]
+    return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+class RosClient:
+    """An rclpy node in the test process: publishes `points` (and `odom`), records `loop_closures` and
+    `/diagnostics`, spinning on a background thread."""
+
+    def __init__(self, points_topic: str = "points") -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import Float64MultiArray
+
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("lpr_test_client", context=self.context)
+        reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        self.points_pub = self.node.create_publisher(PointCloud2, points_topic, reliable)
+        self.odom_pub = self.node.create_publisher(Odometry, "odom", reliable)
+        self.loops: list[Any] = []
+        self.diagnostics: list[Any] = []
+        self._lock = threading.Lock()
+        self.node.create_subscription(Float64MultiArray, "loop_closures", self._record(self.loops), reliable)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._record(self.diagnostics), 10)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def _record(self, sink: list[Any]) -> Callable[[Any], None]:
+        def callback(msg: Any) -> None:
+            with self._lock:
+                sink.append(msg)
+
+        return callback
+
+    def wait_for_subscriber(self, timeout: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.points_pub.get_subscription_count() > 0:
+                return True
+            time.sleep(0.05)
+        return False
+
+    def latest_diagnostics(self) -> dict[str, str]:
+        with self._lock:
+            if not self.diagnostics:
+                return {}
+            status = self.diagnostics[-1].status[0]
+            level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
+            return {kv.key: kv.value for kv in status.values} | {"message": status.message, "level": str(level)}
+
+    def wait_until(self, predicate: Callable[[dict[str, str]], bool], timeout: float = 60.0) -> dict[str, str]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            diag = self.latest_diagnostics()
+            if diag and predicate(diag):
+                return diag
+            time.sleep(0.1)
+        return self.latest_diagnostics()
+
+    def loop_rows(self) -> list[tuple[float, ...]]:
+        with self._lock:
+            return [tuple(m.data) for m in self.loops]
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+        self._thread.join(timeout=5)

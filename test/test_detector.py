@@ -1,0 +1,149 @@
+"""LoopClosureDetector on real scans: loops where the ground truth has them, none where it has none."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lpr_core.config import load_detector_config
+from lpr_core.detector import LoopClosureDetector
+from lpr_core.scan import Scan
+from msg_adapters.readers import read_kitti_bin, read_kitti_poses, read_pcd
+
+SECOND = 1_000_000_000
+
+
+def kitti_frames(real_data, sequence: str = "00") -> list[Scan]:
+    files = sorted((real_data / f"kitti_odometry/sequences/{sequence}/velodyne").glob("00000[0-8].bin"))
+    return [read_kitti_bin(f) for f in files]
+
+
+def drive_twice(scans: list[Scan], gap_s: float) -> list[Scan]:
+    """The same frames driven again gap_s later (stamps 0.2 s apart), as a revisit of the same street."""
+    out = []
+    for lap in range(2):
+        for i, scan in enumerate(scans):
+            stamp = 1_700_000_000 * SECOND + int((lap * gap_s + 0.2 * i) * SECOND)
+            out.append(Scan(scan.points, stamp_ns=stamp, intensity=scan.intensity))
+    return out
+
+
+def test_a_revisit_matches_the_same_frames_of_the_first_lap(real_data):
+    scans = kitti_frames(real_data)
+    detector = LoopClosureDetector(load_detector_config())
+    found = []
+    for scan in drive_twice(scans, gap_s=60.0):
+        found += detector.process(scan).candidates
+    n = len(scans)
+    assert [(c.query_id, c.match_id) for c in found] == [(n + i, i) for i in range(n)]
+    for c in found:
+        assert c.distance == pytest.approx(0.0, abs=1e-6)
+        assert c.yaw_rad == pytest.approx(0.0, abs=1e-9)
+        assert c.query_stamp - c.match_stamp == pytest.approx(60.0)
+
+
+def test_nothing_inside_the_exclusion_window_is_matched(real_data):
+    """Message stamps, not wall time: the second lap only 20 s later is within the 30 s window."""
+    detector = LoopClosureDetector(load_detector_config())
+    found = [c for scan in drive_twice(kitti_frames(real_data), gap_s=20.0) for c in detector.process(scan).candidates]
+    assert found == []
+    shorter = LoopClosureDetector(load_detector_config(overrides={"exclusion_window_s": 10.0}))
+    found = [c for scan in drive_twice(kitti_frames(real_data), gap_s=20.0) for c in shorter.process(scan).candidates]
+    assert len(found) == 5
+
+
+def test_a_turned_revisit_reports_the_yaw(real_data):
+    scans = kitti_frames(real_data)
+    detector = LoopClosureDetector(load_detector_config())
+    detector.process(Scan(scans[4].points, stamp_ns=0))
+    yaw = np.radians(90.0)
+    c, s = np.cos(-yaw), np.sin(-yaw)  # the sensor turned +90 deg: points turn -90 deg in its frame
+    turned = scans[4].points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32).T
+    result = detector.process(Scan(turned.astype(np.float32), stamp_ns=100 * SECOND))
+    assert len(result.candidates) == 1
+    assert np.degrees(result.candidates[0].yaw_rad) == pytest.approx(90.0, abs=1e-6)
+
+
+def test_different_drives_never_close_a_loop(real_data):
+    """KITTI 00, 02, 05, 06 and 08 are different places: played one after another, no candidate is reported."""
+    detector = LoopClosureDetector(load_detector_config(overrides={"exclusion_window_s": 0.0}))
+    stamp = 0
+    reported = []
+    for sequence in ("00", "02", "05", "06", "08"):
+        for scan in kitti_frames(real_data, sequence):
+            stamp += 100 * SECOND
+            result = detector.process(Scan(scan.points, stamp_ns=stamp))
+            reported += [(sequence, c) for c in result.candidates]
+    # frames of one sequence are within ~10 m of each other: a match may only ever be within the same drive
+    assert all(c.match_id // 5 == c.query_id // 5 for _, c in reported)
+
+
+def test_mulran_keyframes_without_revisits_give_no_loop_closures(real_data):
+    root = real_data / "mulran_kaist03"
+    stamps = np.loadtxt(root / "times.txt")[:21]
+    detector = LoopClosureDetector(load_detector_config())
+    found = []
+    for i, path in enumerate(sorted((root / "Scans").glob("*.pcd"))):
+        scan = read_pcd(path)
+        scan.stamp_ns = int(round(stamps[i] * 1e9))
+        found += detector.process(scan).candidates
+    assert found == []
+
+
+def test_kitti_ground_truth_agrees_with_a_short_window_match(real_data):
+    """With the window shrunk to 0.5 s and a looser threshold, frames 0-8 of KITTI 00 (~1.5 m apart) match each
+    other; every match is a nearby frame."""
+    poses = read_kitti_poses(real_data / "kitti_odometry/sequences/00/poses.txt")
+    files = sorted((real_data / "kitti_odometry/sequences/00/velodyne").glob("00000[0-8].bin"))
+    frame_of = {}
+    detector = LoopClosureDetector(load_detector_config(overrides={"exclusion_window_s": 0.5, "distance_threshold": 0.2}))
+    found = []
+    for path in files:
+        index = int(path.stem)
+        scan = read_kitti_bin(path)
+        scan.stamp_ns = index * SECOND
+        frame_of[scan.stamp_ns] = index
+        found += detector.process(scan).candidates
+    assert len(found) >= 4, "neighbouring frames ~1.5 m apart should fall under a 0.2 threshold"
+    for c in found:
+        gap = np.linalg.norm(poses[frame_of[c.query_stamp_ns], :3, 3] - poses[frame_of[c.match_stamp_ns], :3, 3])
+        assert gap < 3.0
+
+
+def test_empty_and_invalid_scans_are_rejected_with_the_reason():
+    detector = LoopClosureDetector(load_detector_config())
+    result = detector.process(Scan(np.zeros((0, 3), np.float32), stamp_ns=1, dropped_invalid=500))
+    assert result.keyframe_id is None and "0 valid points" in result.rejected
+    assert len(detector.database) == 0
+
+
+def test_keyframe_policy_every_nth_scan_and_by_odometry_distance(real_data):
+    scan = kitti_frames(real_data)[0]
+    every_third = LoopClosureDetector(load_detector_config(overrides={"keyframe_every_n": 3}))
+    ids = [every_third.process(Scan(scan.points, stamp_ns=i)).keyframe_id for i in range(7)]
+    assert ids == [0, None, None, 1, None, None, 2]
+
+    by_distance = LoopClosureDetector(load_detector_config(overrides={"keyframe_distance_m": 2.0}))
+    ids = []
+    for i, x in enumerate([0.0, 0.5, 1.0, 2.1, 2.5, 4.0, 4.2]):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        ids.append(by_distance.process(Scan(scan.points, stamp_ns=i), pose).keyframe_id)
+    assert ids == [0, None, None, 1, None, None, 2]
+    stored = by_distance.pose_of(1)
+    assert stored is not None and stored[0, 3] == pytest.approx(2.1)
+
+
+def test_saved_database_lets_a_second_session_match_at_once(real_data, tmp_path):
+    scans = kitti_frames(real_data)
+    path = tmp_path / "keyframes.npz"
+    config = load_detector_config(overrides={"database_path": str(path)})
+    first, note = LoopClosureDetector.open(config)
+    assert note is None and len(first.database) == 0
+    for i, scan in enumerate(scans):
+        first.process(Scan(scan.points, stamp_ns=i * SECOND))
+    first.save()
+    # the second session replays the same stamps: earlier sessions are always eligible
+    second, _ = LoopClosureDetector.open(config)
+    result = second.process(Scan(scans[2].points, stamp_ns=2 * SECOND))
+    assert [(c.query_id, c.match_id) for c in result.candidates] == [(len(scans), 2)]
