@@ -85,7 +85,7 @@ def test_mulran_keyframes_without_revisits_give_no_loop_closures(real_data):
     found = []
     for i, path in enumerate(sorted((root / "Scans").glob("*.pcd"))):
         scan = read_pcd(path)
-        scan.stamp_ns = int(round(stamps[i] * 1e9))
+        scan.stamp_ns = round(stamps[i] * 1e9)
         found += detector.process(scan).candidates
     assert found == []
 
