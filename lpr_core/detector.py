@@ -135,8 +135,9 @@ class LoopClosureDetector:
         t1 = time.perf_counter()
         result.seconds["preprocess"] = t1 - t0
         if len(prepared.points) < self.config.min_points:
+            invalid = f", {scan.dropped_invalid} NaN/inf dropped" if scan.dropped_invalid else ""
             result.rejected = (f"only {len(prepared.points)} valid points after preprocessing "
-                               f"(min_points is {self.config.min_points}; {len(scan)} decoded)")
+                               f"(min_points is {self.config.min_points}; {len(scan)} decoded{invalid})")
             return result
         if self.model.needs_camera and scan.camera is None:
             result.rejected = f"model {self.model.name} needs a camera image with the scan, and none arrived"

@@ -11,6 +11,7 @@ the descriptor run on a worker thread, so the executor never blocks.
 
 from __future__ import annotations
 
+import re
 import sys
 import threading
 import time
@@ -150,12 +151,14 @@ class LoopClosureNode(Node):
         self.latencies.append(time.perf_counter() - t0)
 
     def _warn(self, kind: str, text: str) -> None:
-        """A warning per kind of problem at most every WARN_PERIOD_S; the counts go to /diagnostics."""
+        """Each distinct problem (its message with the numbers taken out) is logged at most every WARN_PERIOD_S;
+        the counts go to /diagnostics."""
         self.last_problem = text
         now = time.monotonic()
-        if now - self._last_warn.get(kind, -1e9) >= WARN_PERIOD_S:
-            self._last_warn[kind] = now
-            self.get_logger().warning(f"{text} ({self.counts.get(kind, 0)} so far)")
+        problem = re.sub(r"[\d.]+", "#", text)
+        if now - self._last_warn.get(problem, -1e9) >= WARN_PERIOD_S:
+            self._last_warn[problem] = now
+            self.get_logger().warning(f"{text} ({self.counts.get(kind, 0)} {kind} so far)")
 
     # -- outputs ---------------------------------------------------------------------------------------------
     def _add_marker_edge(self, candidate: LoopCandidate) -> None:

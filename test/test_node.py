@@ -1,0 +1,258 @@
+"""loop_closure_node as users run it: a real process on real DDS (localhost), fed real KITTI scans."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+from ros_harness import REPO, NodeProcess, RosClient, run_node_to_exit
+
+from lpr_core.scan import Scan
+from msg_adapters.readers import read_kitti_bin
+
+SECOND = 1_000_000_000
+RELIABLE = "qos_overrides./points.subscription.reliability:=reliable"  # no DDS loss between test and node
+
+
+@pytest.fixture
+def kitti_scans(real_data) -> list[Scan]:
+    files = sorted((real_data / "kitti_odometry/sequences/00/velodyne").glob("00000[0-8].bin"))
+    return [read_kitti_bin(f) for f in files]
+
+
+@pytest.fixture
+def node_factory(ros_domain, tmp_path):
+    started: list[NodeProcess] = []
+
+    def start(*ros_args: str, log: str = "node.log") -> NodeProcess:
+        node = NodeProcess(list(ros_args), tmp_path / log)
+        started.append(node)
+        return node
+
+    yield start
+    for node in started:
+        node.stop(signal.SIGKILL if node.proc.poll() is None else signal.SIGINT)
+
+
+@pytest.fixture
+def client(ros_domain):
+    c = RosClient()
+    yield c
+    c.close()
+
+
+def cloud(scan: Scan, stamp_ns: int):
+    from lpr_ros.messages import rclpy_kit
+    from msg_adapters.pointcloud2 import scan_to_pointcloud2
+
+    return scan_to_pointcloud2(Scan(scan.points, stamp_ns=stamp_ns, frame_id="velodyne", intensity=scan.intensity), rclpy_kit())
+
+
+def publish_laps(client: RosClient, scans: list[Scan], laps: int, start_ns: int, gap_s: float = 40.0,
+                 period_s: float = 0.1) -> int:
+    """Drive the same frames `laps` times, gap_s apart in message time; returns how many were published."""
+    count = 0
+    for lap in range(laps):
+        for i, scan in enumerate(scans):
+            client.points_pub.publish(cloud(scan, start_ns + int((lap * gap_s + 0.1 * i) * SECOND)))
+            count += 1
+            time.sleep(period_s)
+    return count
+
+
+def test_node_reports_revisits_on_loop_closures_in_lio_sam_layout(node_factory, client, kitti_scans):
+    node = node_factory("-p", RELIABLE)
+    assert client.wait_for_subscriber(), node.output()
+    sent = publish_laps(client, kitti_scans, laps=2, start_ns=1_700_000_000 * SECOND)
+    diag = client.wait_until(lambda d: d["scans_processed"] == str(sent), timeout=60)
+    assert diag["scans_processed"] == str(sent), node.output()
+    deadline = time.monotonic() + 10
+    while len(client.loops) < len(kitti_scans) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    rows = client.loop_rows()
+    n = len(kitti_scans)
+    assert [(int(r[2]), int(r[3])) for r in rows] == [(n + i, i) for i in range(n)]
+    for r in rows:
+        assert r[0] - r[1] == pytest.approx(40.0, abs=1e-3)  # data[0] query stamp, data[1] match stamp (LIO-SAM)
+    labels = [d.label for d in client.loops[0].layout.dim]
+    assert labels == ["query_stamp", "match_stamp", "query_id", "match_id", "distance", "yaw_rad"]
+    assert diag["keyframes"] == str(sent) and diag["database_size"] == str(sent)
+    assert node.stop() == 0
+
+
+def test_remapped_points_topic_and_params_file_with_override(ros_domain, node_factory, kitti_scans):
+    params = REPO / "config" / "scan_context.yaml"
+    node = node_factory("--params-file", str(params), "-p", "exclusion_window_s:=15.0", "-r", "points:=/velodyne_points",
+                        "-p", "qos_overrides./velodyne_points.subscription.reliability:=reliable")
+    assert node.wait_for_output("listening on /velodyne_points"), node.output()
+    assert "exclusion window 15.0 s" in node.output() and "threshold 0.13" in node.output()
+    c = RosClient(points_topic="/velodyne_points")
+    try:
+        assert c.wait_for_subscriber()
+        sent = publish_laps(c, kitti_scans[:3], laps=2, start_ns=0, gap_s=20.0)  # 20 s > the 15 s window
+        c.wait_until(lambda d: d["scans_processed"] == str(sent), timeout=60)
+        deadline = time.monotonic() + 10
+        while len(c.loops) < 3 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert len(c.loops) == 3
+    finally:
+        c.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["-p", "model:=no_such_model"], "unknown model 'no_such_model'"),
+        (["-p", "distance_threshold:=0.0"], "distance_threshold must be positive"),
+        (["-p", "distance_threshold:=-0.5"], "distance_threshold must be positive"),
+        (["-p", "checkpoint:=/nonexistent/model.pt"], "checkpoint '/nonexistent/model.pt' does not exist"),
+        (["-p", "preprocessing.max_range_m:=-1.0"], "max_range_m"),
+    ],
+)
+def test_bad_parameters_stop_the_node_with_one_clear_message(ros_domain, args, message):
+    result = run_node_to_exit(args)
+    assert result.returncode != 0
+    assert message in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def malformed_clouds(scan: Scan) -> dict[str, object]:
+    """PointCloud2 messages real drivers (or broken bridges) send that cannot be decoded as declared."""
+    from sensor_msgs.msg import PointField
+
+    def variant(**changes):
+        msg = cloud(scan, 5 * SECOND)
+        for name, value in changes.items():
+            setattr(msg, name, value)
+        return msg
+
+    good = cloud(scan, 5 * SECOND)
+    no_xyz = [PointField(name=n, offset=o, datatype=PointField.FLOAT32, count=1) for n, o in (("a", 0), ("b", 4), ("c", 8))]
+    unknown = [PointField(name=f.name, offset=f.offset, datatype=42 if f.name == "x" else f.datatype, count=1)
+               for f in good.fields]
+    return {
+        "missing x/y/z": variant(fields=no_xyz),
+        "data too short": variant(data=good.data[: len(good.data) // 2]),
+        "point_step too small": variant(point_step=8, row_step=8 * good.width),
+        "unknown datatype": variant(fields=unknown),
+    }
+
+
+def test_malformed_empty_and_nan_clouds_are_skipped_counted_and_the_node_goes_on(node_factory, client, kitti_scans):
+    node = node_factory("-p", RELIABLE, "-p", "exclusion_window_s:=1.0")
+    assert client.wait_for_subscriber(), node.output()
+    bad = malformed_clouds(kitti_scans[0])
+    for msg in bad.values():
+        client.points_pub.publish(msg)
+        time.sleep(0.05)
+    client.points_pub.publish(cloud(Scan(np.zeros((0, 3), np.float32)), 6 * SECOND))  # empty cloud
+    nan = np.full((1000, 3), np.nan, np.float32)
+    client.points_pub.publish(cloud(Scan(nan, intensity=np.zeros(1000, np.float32)), 7 * SECOND))  # NaN-only
+    # then good scans: the same place twice, 10 s apart
+    client.points_pub.publish(cloud(kitti_scans[0], 10 * SECOND))
+    client.points_pub.publish(cloud(kitti_scans[0], 20 * SECOND))
+    diag = client.wait_until(lambda d: d["keyframes"] == "2", timeout=60)
+    assert diag["scans_malformed"] == str(len(bad)), node.output()
+    assert diag["scans_rejected"] == "2"
+    assert diag["keyframes"] == "2"
+    assert diag["level"] == "1"  # WARN while problems were seen
+    deadline = time.monotonic() + 10
+    while not client.loops and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(client.loops) == 1
+    log = node.output()
+    for text in ("no x/y/z field", "fewer than", "runs past point_step", "unknown datatype 42", "0 valid points",
+                 "1000 NaN/inf dropped"):
+        assert text in log, f"no warning naming {text!r}:\n{log}"
+    assert node.proc.poll() is None
+
+
+def test_overload_drops_the_oldest_scans_and_keeps_memory_flat(node_factory, client, kitti_scans):
+    # RANSAC on every full scan makes the node slower than the flood below
+    node = node_factory("-p", RELIABLE, "-p", "queue_size:=3", "-p", "preprocessing.ground_removal:=ransac",
+                        "-p", "preprocessing.ground_fit_voxel_m:=0.0")
+    assert client.wait_for_subscriber(), node.output()
+    msg = cloud(kitti_scans[0], 0)
+    rss = []
+    for i in range(300):
+        msg.header.stamp.sec = i
+        client.points_pub.publish(msg)
+        if i % 100 == 99:
+            rss.append(node.rss_mb())
+        time.sleep(0.002)
+    time.sleep(2.0)  # let DDS deliver what it will; the reader's own history may drop some before the node sees them
+
+    def settled(d: dict[str, str]) -> bool:
+        return d["queue_length"] == "0" and int(d["scans_processed"]) + int(d["scans_dropped_queue_full"]) == int(
+            d["scans_received"])
+
+    diag = client.wait_until(settled, timeout=120)
+    received, dropped, processed = (int(diag[k]) for k in ("scans_received", "scans_dropped_queue_full", "scans_processed"))
+    assert settled(diag), diag
+    assert received > 50 and dropped > 0 and processed < received
+    # 300 queued clouds would be ~550 MB; a bounded queue keeps the node's memory where it was
+    assert rss[-1] - rss[0] < 100, rss
+    assert node.stop() == 0
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
+def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_restart(ros_domain, node_factory, kitti_scans,
+                                                                                    tmp_path, stop_signal):
+    database = tmp_path / "keyframes.npz"
+    first = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", log="first.log")
+    c = RosClient()
+    try:
+        assert c.wait_for_subscriber()
+        sent = publish_laps(c, kitti_scans, laps=1, start_ns=100 * SECOND)
+        c.wait_until(lambda d: d["database_size"] == str(sent), timeout=60)
+    finally:
+        c.close()
+    assert first.stop(stop_signal) == 0
+    assert database.is_file(), first.output()
+    assert f"saved {len(kitti_scans)} keyframes" in first.output()
+
+    second = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", log="second.log")
+    c = RosClient()
+    try:
+        assert c.wait_for_subscriber()
+        assert f"with {len(kitti_scans)} keyframes" in second.output()
+        # the second drive starts right away, stamps and all: the first drive's keyframes match at once
+        publish_laps(c, kitti_scans[:2], laps=1, start_ns=100 * SECOND)
+        deadline = time.monotonic() + 30
+        while len(c.loops) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert [(int(r[2]), int(r[3])) for r in c.loop_rows()] == [(len(kitti_scans), 0), (len(kitti_scans) + 1, 1)]
+    finally:
+        c.close()
+    assert second.stop() == 0
+
+
+def test_corrupt_database_is_kept_aside_and_the_node_starts_empty(node_factory, tmp_path):
+    database = tmp_path / "keyframes.npz"
+    database.write_bytes(b"PK\x03\x04 this is not a keyframe database")
+    node = node_factory("-p", f"database_path:={database}")
+    assert node.wait_for_output("listening on"), node.output()
+    log = node.output()
+    assert "with 0 keyframes" in log
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("keyframes.npz.corrupt")]
+    assert len(aside) == 1 and aside[0].read_bytes() == b"PK\x03\x04 this is not a keyframe database"
+    assert "corrupt" in log.lower()
+    assert node.stop() == 0
+    assert database.is_file()  # the new, valid database saved on shutdown
+
+
+def test_database_of_another_configuration_is_refused_not_overwritten(ros_domain, tmp_path, kitti_scans):
+    from lpr_core.config import load_detector_config
+    from lpr_core.detector import LoopClosureDetector
+
+    database = tmp_path / "keyframes.npz"
+    other = LoopClosureDetector(load_detector_config(overrides={"scan_context.num_sectors": 120}))
+    other.process(kitti_scans[0])
+    other.save(str(database))
+    before = database.read_bytes()
+    result = run_node_to_exit(["-p", f"database_path:={database}"])
+    assert result.returncode != 0
+    assert "preprocessing hash" in result.stderr
+    assert database.read_bytes() == before
