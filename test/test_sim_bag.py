@@ -1,0 +1,110 @@
+"""`lpr sim` as a user runs it: the bag it writes reads back through rosbags and the message adapters, matches the
+Python API's drive and the ground-truth TUM file, and an existing bag is never overwritten."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from lpr_core.geometry import read_tum
+from lpr_core.sim import START_STAMP_NS, SimConfig, simulate_drive
+from lpr_ros.cli import main
+from msg_adapters.image import camera_info_to_intrinsics, image_to_rgb
+from msg_adapters.odometry import odometry_to_pose
+from msg_adapters.pointcloud2 import pointcloud2_to_scan
+
+SCANS = 6
+
+
+def read_bag(bag: Path) -> dict[str, list[object]]:
+    """Every message of the bag, decoded by the adapters, per topic in stamp order."""
+    decode = {"/points": pointcloud2_to_scan, "/image": image_to_rgb, "/camera_info": camera_info_to_intrinsics,
+              "/odom": odometry_to_pose}
+    out: dict[str, list[object]] = {}
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, _, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            out.setdefault(conn.topic, []).append((msg, decode[conn.topic](msg)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def sqlite_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("sim") / "drive"
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        rc = main(["sim", str(out), "--seed", "4", "--scans", str(SCANS), "--sensor", "vlp16"])
+    assert rc == 0
+    return out, stdout.getvalue()
+
+
+def test_bag_holds_points_images_camera_info_and_odometry_at_the_scan_stamps(sqlite_run: tuple[Path, str]) -> None:
+    out, _ = sqlite_run
+    topics = read_bag(out / "bag")
+    assert sorted(topics) == ["/camera_info", "/image", "/odom", "/points"]
+    assert all(len(messages) == SCANS for messages in topics.values())
+    stamps = [scan.stamp_ns for _, scan in topics["/points"]]
+    assert stamps == [START_STAMP_NS + k * 100_000_000 for k in range(SCANS)]
+    for (_, scan), (image_msg, rgb), (_, intr), (odom_msg, (odom_stamp, pose)) in zip(
+            topics["/points"], topics["/image"], topics["/camera_info"], topics["/odom"], strict=True):
+        assert scan.frame_id == "velodyne" and scan.ring is not None and scan.time is not None
+        assert set(np.unique(scan.ring)) == set(range(16)) and 10_000 < len(scan) < 16 * 1800
+        assert image_msg.encoding == "rgb8" and rgb.shape == (375, 1242, 3) and rgb.std() > 20.0
+        assert image_msg.header.stamp.sec == scan.stamp_ns // 1_000_000_000
+        assert intr.width == 1242 and intr.height == 375 and intr.K[0, 0] == pytest.approx(718.856)
+        assert odom_stamp == scan.stamp_ns and odom_msg.header.frame_id == "odom" and odom_msg.child_frame_id == "velodyne"
+        assert 5.0 < odom_msg.twist.twist.linear.x < 12.0  # ~10 m/s along the LiDAR's x
+        assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+def test_bag_and_ground_truth_match_the_python_api_drive(sqlite_run: tuple[Path, str]) -> None:
+    out, _ = sqlite_run
+    drive = simulate_drive(SimConfig(seed=4, scans=SCANS, sensor="vlp16"))
+    topics = read_bag(out / "bag")
+    stamps, poses = read_tum(out / "poses.tum")
+    assert np.abs(stamps - drive.stamps_ns).max() < 1000  # TUM seconds carry the stamps to within a microsecond
+    assert np.allclose(poses, drive.gt_poses, atol=1e-6)
+    last = drive.frame(SCANS - 1)
+    bag_scan = topics["/points"][-1][1]
+    for field in ("points", "intensity", "ring", "time"):
+        assert np.array_equal(getattr(bag_scan, field), getattr(last.scan, field))
+    assert np.array_equal(topics["/image"][-1][1], last.scan.camera.image)
+    assert np.allclose(topics["/odom"][-1][1][1], drive.odom_poses[-1], atol=1e-6)
+
+
+def test_summary_names_the_drive_and_what_was_written(sqlite_run: tuple[Path, str]) -> None:
+    out, text = sqlite_run
+    assert f"{SCANS} vlp16 scans" in text and "revisit frames" in text and str(out / "bag") in text and "scans/s" in text
+
+
+def test_mcap_bag_without_camera_has_points_and_odometry_only(tmp_path: Path) -> None:
+    assert main(["sim", str(tmp_path), "--scans", "3", "--sensor", "os128", "--storage", "mcap", "--no-camera",
+                 "--trajectory", "reverse"]) == 0
+    assert (tmp_path / "bag" / "bag.mcap").is_file()
+    topics = read_bag(tmp_path / "bag")
+    assert sorted(topics) == ["/odom", "/points"]
+    scan = topics["/points"][0][1]
+    assert scan.frame_id == "os_sensor" and int(scan.ring.max()) == 127
+
+
+def test_an_existing_bag_is_never_overwritten(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "bag").mkdir()
+    keep = tmp_path / "bag" / "metadata.yaml"
+    keep.write_text("someone else's bag\n")
+    assert main(["sim", str(tmp_path), "--scans", "2", "--sensor", "vlp16", "--no-camera"]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert keep.read_text() == "someone else's bag\n"
+    assert sorted(p.name for p in (tmp_path / "bag").iterdir()) == ["metadata.yaml"]
+    assert not (tmp_path / "poses.tum").exists()
+
+
+def test_an_empty_bag_directory_is_filled(tmp_path: Path) -> None:
+    (tmp_path / "bag").mkdir()
+    assert main(["sim", str(tmp_path), "--scans", "2", "--sensor", "vlp16", "--no-camera"]) == 0
+    assert len(read_bag(tmp_path / "bag")["/points"]) == 2
