@@ -46,8 +46,9 @@ def write_tum(path: str | Path, stamps_ns: np.ndarray, poses: np.ndarray) -> Non
     rows = poses_to_tum(stamps_ns, poses)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
-        for row in rows:
-            f.write(f"{row[0]:.9f} " + " ".join(f"{v:.9g}" for v in row[1:]) + "\n")
+        for stamp_ns, row in zip(np.asarray(stamps_ns, dtype=np.int64).tolist(), rows, strict=True):
+            sec, nsec = divmod(stamp_ns, 1_000_000_000)  # exact: the header stamps, not a float64 rounding of them
+            f.write(f"{sec}.{nsec:09d} " + " ".join(f"{v:.9g}" for v in row[1:]) + "\n")
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -65,5 +66,13 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
     poses[:, :3, 3] = rows[:, 1:4]
-    stamps_ns = np.round(rows[:, 0] * 1e9).astype(np.int64)
+    stamps_ns = np.array([_stamp_ns(line.split()[0]) for line in path.read_text().splitlines()
+                          if line.strip() and not line.startswith("#")], dtype=np.int64)
     return stamps_ns, poses
+
+
+def _stamp_ns(text: str) -> int:
+    """A decimal seconds string to integer nanoseconds without float rounding."""
+    whole, _, frac = text.partition(".")
+    sign = -1 if whole.startswith("-") else 1
+    return int(whole) * 1_000_000_000 + sign * int((frac + "000000000")[:9])

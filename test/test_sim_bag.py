@@ -68,7 +68,7 @@ def test_bag_and_ground_truth_match_the_python_api_drive(sqlite_run: tuple[Path,
     drive = simulate_drive(SimConfig(seed=4, scans=SCANS, sensor="vlp16"))
     topics = read_bag(out / "bag")
     stamps, poses = read_tum(out / "poses.tum")
-    assert np.abs(stamps - drive.stamps_ns).max() < 1000  # TUM seconds carry the stamps to within a microsecond
+    np.testing.assert_array_equal(stamps, drive.stamps_ns)  # TUM stamps are the header stamps, to the nanosecond
     assert np.allclose(poses, drive.gt_poses, atol=1e-6)
     last = drive.frame(SCANS - 1)
     bag_scan = topics["/points"][-1][1]
