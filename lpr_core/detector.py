@@ -21,6 +21,8 @@ from lpr_core.preprocess import Preprocessor
 from lpr_core.scan import Scan
 
 STAGES = ("preprocess", "describe", "query")
+# The loop_closures message (std_msgs/Float64MultiArray): data[i] is LOOP_FIELDS[i]; the first two as LIO-SAM reads them.
+LOOP_FIELDS = ("query_stamp", "match_stamp", "query_id", "match_id", "distance", "yaw_rad")
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,18 @@ class LoopCandidate:
     @property
     def match_stamp(self) -> float:
         return self.match_stamp_ns * 1e-9
+
+    def to_data(self) -> list[float]:
+        """The values of the loop_closures message, in LOOP_FIELDS order."""
+        return [self.query_stamp, self.match_stamp, float(self.query_id), float(self.match_id), self.distance, self.yaw_rad]
+
+    @classmethod
+    def from_data(cls, data: list[float] | tuple[float, ...]) -> LoopCandidate:
+        """A candidate from a loop_closures message (stamps as float seconds: exact to a fraction of a microsecond)."""
+        if len(data) < 5:
+            raise ValueError(f"a loop_closures message has at least 5 values ({', '.join(LOOP_FIELDS[:5])}), got {len(data)}")
+        yaw = float(data[5]) if len(data) > 5 else float("nan")
+        return cls(round(data[0] * 1e9), round(data[1] * 1e9), int(data[2]), int(data[3]), float(data[4]), yaw)
 
 
 @dataclass

@@ -82,12 +82,9 @@ def score_candidates(
     is one with an older ground-truth neighbour within tp_radius_m beyond the exclusion window.
     """
     gt_stamps_ns = np.asarray(gt_stamps_ns, dtype=np.int64)
-    order = np.argsort(gt_stamps_ns)
 
     def position(stamps: np.ndarray) -> np.ndarray:
-        i = np.clip(np.searchsorted(gt_stamps_ns[order], stamps), 1, len(order) - 1)
-        nearer = np.where(np.abs(gt_stamps_ns[order][i - 1] - stamps) <= np.abs(gt_stamps_ns[order][i] - stamps), i - 1, i)
-        return np.asarray(gt_positions)[order][nearer]
+        return np.asarray(gt_positions)[_nearest(gt_stamps_ns, stamps)]
 
     pairs_ns = np.asarray(pairs_ns, dtype=np.int64).reshape(-1, 2)
     gaps = np.linalg.norm(position(pairs_ns[:, 0]) - position(pairs_ns[:, 1]), axis=1) if len(pairs_ns) else np.zeros(0)
@@ -95,6 +92,20 @@ def score_candidates(
     fp = gaps > protocol.fp_radius_m
     query_stamps_ns = np.asarray(query_stamps_ns, dtype=np.int64)
     revisit = revisit_mask(position(query_stamps_ns), query_stamps_ns, protocol)
-    found = set(pairs_ns[tp, 0].tolist())
-    found_revisits = int(sum(1 for s, r in zip(query_stamps_ns.tolist(), revisit, strict=True) if r and s in found))
+    # the queried frame of each true positive (stamps that went through float seconds are off by nanoseconds)
+    found = np.zeros(len(query_stamps_ns), dtype=bool)
+    if len(query_stamps_ns) and tp.any():
+        found[_nearest(query_stamps_ns, pairs_ns[tp, 0])] = True
+    found_revisits = int((found & revisit).sum())
     return LoopScores(int(tp.sum()), int(fp.sum()), int((~tp & ~fp).sum()), int(revisit.sum()), found_revisits)
+
+
+def _nearest(reference: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """Index into `reference` of the stamp nearest each of `stamps`."""
+    order = np.argsort(reference)
+    ordered = reference[order]
+    i = np.clip(np.searchsorted(ordered, stamps), 1, max(len(ordered) - 1, 1))
+    if len(ordered) == 1:
+        return np.zeros(len(stamps), dtype=np.int64)
+    nearer = np.where(np.abs(ordered[i - 1] - stamps) <= np.abs(ordered[i] - stamps), i - 1, i)
+    return order[nearer]

@@ -33,14 +33,13 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
 from lpr_core.config import NODE_PARAMS, DetectorConfig, model_defaults
-from lpr_core.detector import LoopCandidate, LoopClosureDetector, ScanResult
+from lpr_core.detector import LOOP_FIELDS, LoopCandidate, LoopClosureDetector, ScanResult
 from lpr_core.errors import LprError, MessageFormatError
 from lpr_core.queueing import LatestQueue, PoseBuffer
 from lpr_core.timing import Timing
 from msg_adapters.odometry import odometry_to_pose
 from msg_adapters.pointcloud2 import pointcloud2_to_scan
 
-LOOP_FIELDS = ("query_stamp", "match_stamp", "query_id", "match_id", "distance", "yaw_rad")
 WARN_PERIOD_S = 5.0
 
 
@@ -49,8 +48,7 @@ def loop_closure_message(candidate: LoopCandidate) -> Float64MultiArray:
     ids, distance and yaw; each layout.dim label names the field at that index."""
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=name, size=1, stride=1) for name in LOOP_FIELDS]
-    msg.data = [candidate.query_stamp, candidate.match_stamp, float(candidate.query_id), float(candidate.match_id),
-                candidate.distance, candidate.yaw_rad]
+    msg.data = candidate.to_data()
     return msg
 
 

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_harness import REPO, NodeProcess, RosClient, run_node_to_exit
 
 from lpr_core.scan import Scan
+from lpr_ros.live import NodeProcess, RosClient, run_node_to_exit
 from msg_adapters.readers import read_kitti_bin
 
+REPO = Path(__file__).resolve().parents[1]
 SECOND = 1_000_000_000
 RELIABLE = "qos_overrides./points.subscription.reliability:=reliable"  # no DDS loss between test and node
 

@@ -27,9 +27,9 @@ def benchmark_scan() -> tuple[Scan, str]:
         files = sorted((data / "kitti_odometry" / "sequences").glob("*/velodyne/*.bin"))
         best = max(files, key=lambda p: p.stat().st_size)
         return read_kitti_bin(best), f"KITTI {best.parent.parent.name}/{best.name}"
-    from lpr_core.sim import simulate_drive_scan
+    from lpr_core.sim import SimConfig, simulate_drive
 
-    return simulate_drive_scan(), "simulated HDL-64"
+    return simulate_drive(SimConfig(scans=1, camera=False)).frame(0).scan, "simulated HDL-64"
 
 
 def run(options: BenchOptions) -> list[BenchRow]:

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from lpr_core.sim import Drive
+    from lpr_core.sim import Drive, SimConfig
     from lpr_ros.bags import BagWriteStats
 
 HELP = "simulate a LiDAR (+ camera, odometry) drive with revisits into a ROS 2 bag and a TUM ground-truth file"
@@ -34,18 +34,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lpr_core.geometry import write_tum
-    from lpr_core.sim import SimConfig, simulate_drive
-    from lpr_ros.bags import write_drive_bag
+    from lpr_core.sim import SimConfig
 
     config = SimConfig(seed=args.seed, scans=args.scans, sensor=args.sensor, trajectory=args.trajectory,
                        camera=not args.no_camera, scan_spacing_m=args.spacing)
+    simulate(config, args.out_dir, args.storage)
+    return 0
+
+
+def simulate(config: SimConfig, out_dir: Path, storage: str = "sqlite3") -> Drive:
+    """Simulate `config` into out_dir/bag and out_dir/poses.tum, printing the summary paragraph."""
+    from lpr_core.geometry import write_tum
+    from lpr_core.sim import simulate_drive
+    from lpr_ros.bags import write_drive_bag
+
     t0 = time.perf_counter()
     drive = simulate_drive(config)
-    stats = write_drive_bag(drive, args.out_dir / "bag", storage=args.storage, progress=True)
-    write_tum(args.out_dir / "poses.tum", drive.stamps_ns, drive.gt_poses)
-    print(summary(drive, stats, args.storage, args.out_dir / "poses.tum", time.perf_counter() - t0))
-    return 0
+    stats = write_drive_bag(drive, out_dir / "bag", storage=storage, progress=True)
+    write_tum(out_dir / "poses.tum", drive.stamps_ns, drive.gt_poses)
+    print(summary(drive, stats, storage, out_dir / "poses.tum", time.perf_counter() - t0), flush=True)
+    return drive
 
 
 def summary(drive: Drive, stats: BagWriteStats, storage: str, tum: Path, wall_s: float) -> str:

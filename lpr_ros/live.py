@@ -1,5 +1,5 @@
-"""Test harness for the live node: the real loop_closure_node in a subprocess, and an rclpy client in the test
-process that publishes scans and collects what the node publishes, over real DDS (localhost only)."""
+"""Driving the live node from Python: loop_closure_node in a subprocess, and an rclpy client that publishes scans
+(or plays a bag) and collects what the node publishes, over real DDS. Used by `make demo` and the tests."""
 
 from __future__ import annotations
 
@@ -12,8 +12,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def node_command() -> list[str]:
@@ -30,7 +28,7 @@ class NodeProcess:
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
         command = [*node_command(), "--ros-args", *ros_args]
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "RCUTILS_COLORIZED_OUTPUT": "0"}
-        self.proc = subprocess.Popen(command, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(command, env=env, stdout=self._log, stderr=subprocess.STDOUT)
 
     def output(self) -> str:
         if not self._log.closed:
@@ -66,15 +64,16 @@ class NodeProcess:
 
 
 def run_node_to_exit(ros_args: list[str], timeout: float = 60.0) -> subprocess.CompletedProcess:
+    """Run the node until it exits by itself (e.g. on bad parameters), capturing its output."""
     command = [*node_command(), "--ros-args", *ros_args]
-    return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
 
 
 class RosClient:
     """An rclpy node in the test process: publishes `points` (and `odom`), records `loop_closures` and
     `/diagnostics`, spinning on a background thread."""
 
-    def __init__(self, points_topic: str = "points") -> None:
+    def __init__(self, points_topic: str = "points", node_name: str = "lpr_client") -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
@@ -86,7 +85,7 @@ class RosClient:
 
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = rclpy.create_node("lpr_test_client", context=self.context)
+        self.node = rclpy.create_node(node_name, context=self.context)
         reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.points_pub = self.node.create_publisher(PointCloud2, points_topic, reliable)
         self.odom_pub = self.node.create_publisher(Odometry, "odom", reliable)
