@@ -71,6 +71,7 @@ class LoopClosureNode(Node):
         self._last_warn: dict[str, float] = {}
         self._save_lock = threading.Lock()
         self._loop_edges: list[tuple[np.ndarray, np.ndarray]] = []
+        self.odom_frame = "odom"  # the markers' frame: that of the odometry messages
 
         self.loop_pub = self.create_publisher(Float64MultiArray, "loop_closures", 10)
         self.marker_pub = self.create_publisher(MarkerArray, "~/markers", 10)
@@ -115,6 +116,7 @@ class LoopClosureNode(Node):
             self._warn("odom", f"skipping odometry message: {exc}")
             return
         self.poses.add(stamp_ns, pose)
+        self.odom_frame = msg.header.frame_id or self.odom_frame
 
     # -- worker thread: the heavy part ---------------------------------------------------------------------
     def _work(self) -> None:
@@ -165,7 +167,7 @@ class LoopClosureNode(Node):
             return
         self._loop_edges.append((query_pose[:3, 3], match_pose[:3, 3]))
         marker = Marker(ns="loop_closures", id=0, type=Marker.LINE_LIST, action=Marker.ADD)
-        marker.header.frame_id = "odom"
+        marker.header.frame_id = self.odom_frame
         marker.header.stamp = self.get_clock().now().to_msg()
         marker.scale.x = 0.3
         marker.color.r, marker.color.g, marker.color.a = 1.0, 0.2, 1.0
