@@ -258,3 +258,30 @@ def test_database_of_another_configuration_is_refused_not_overwritten(ros_domain
     assert result.returncode != 0
     assert "preprocessing hash" in result.stderr
     assert database.read_bytes() == before
+
+
+def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, kitti_scans):
+    from visualization_msgs.msg import MarkerArray
+
+    from lpr_ros.messages import rclpy_kit
+    from msg_adapters.odometry import pose_to_odometry
+
+    markers: list[MarkerArray] = []
+    client.node.create_subscription(MarkerArray, "/loop_closure_node/markers", markers.append, 10)
+    node = node_factory("-p", RELIABLE)
+    assert client.wait_for_subscriber(), node.output()
+    kit = rclpy_kit()
+    for lap, stamp_s in enumerate((100.0, 200.0)):
+        pose = np.eye(4)
+        pose[:3, 3] = (10.0 * lap, 5.0, 0.0)  # odometry drifted 10 m between the laps
+        client.odom_pub.publish(pose_to_odometry(pose, kit, int(stamp_s * SECOND), frame_id="map"))
+        time.sleep(0.2)
+        client.points_pub.publish(cloud(kitti_scans[0], int(stamp_s * SECOND)))
+        time.sleep(0.3)
+    deadline = time.monotonic() + 20
+    while not markers and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert markers, node.output()
+    edge = markers[-1].markers[0]
+    assert edge.header.frame_id == "map"
+    assert [(p.x, p.y) for p in edge.points] == [(10.0, 5.0), (0.0, 5.0)]  # query then match
