@@ -21,9 +21,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-open3d-pip</exec_depend>
-  <exec_depend>python3-rosbags-pip</exec_depend>
-  <exec_depend>python3-torch-pip</exec_depend>
+  <!-- open3d, rosbags and torch have no rosdep keys that every distro resolves: pip install -r requirements.txt -->
 
   <test_depend>python3-pytest</test_depend>
 
