@@ -15,6 +15,7 @@ import re
 import sys
 import threading
 import time
+import traceback
 from collections import deque
 from typing import Any
 
@@ -65,7 +66,7 @@ class LoopClosureNode(Node):
 
         self.scans: LatestQueue[PointCloud2] = LatestQueue(self.queue_size)
         self.poses = PoseBuffer()
-        self.counts = {"received": 0, "processed": 0, "keyframes": 0, "malformed": 0, "rejected": 0, "loops": 0}
+        self.counts = {"received": 0, "processed": 0, "keyframes": 0, "malformed": 0, "rejected": 0, "loops": 0, "errors": 0}
         self.latencies: deque[float] = deque(maxlen=200)
         self.last_problem = ""
         self._last_warn: dict[str, float] = {}
@@ -102,6 +103,11 @@ class LoopClosureNode(Node):
         params: dict[str, Any] = {"model": model}
         for name, default in defaults.items():
             params[name] = self.declare_parameter(name, default, loose).value
+        overrides = getattr(self, "_parameter_overrides", {})  # what --ros-args / --params-file set
+        unknown = sorted(n for n in overrides if n not in params and n != "use_sim_time" and not n.startswith("qos_overrides."))
+        if unknown:
+            self.get_logger().warning(f"ignoring unknown parameter(s) {', '.join(unknown)}; "
+                                      f"known: {', '.join(sorted(params))}")
         return params
 
     # -- callbacks (executor threads): cheap ----------------------------------------------------------------
@@ -120,12 +126,20 @@ class LoopClosureNode(Node):
 
     # -- worker thread: the heavy part ---------------------------------------------------------------------
     def _work(self) -> None:
+        """Process queued scans and autosave; an unexpected error is logged and counted, never the end of the worker."""
         while self._running:
             msg = self.scans.get(timeout=0.2)
-            if msg is not None:
-                self._process(msg)
-            if self.config.autosave_period_s > 0 and time.monotonic() - self._last_save >= self.config.autosave_period_s:
-                self.save()
+            try:
+                if msg is not None:
+                    self._process(msg)
+                if self.config.autosave_period_s > 0 and time.monotonic() - self._last_save >= self.config.autosave_period_s:
+                    self.save()
+            except LprError as exc:
+                self.counts["errors"] += 1
+                self._warn("errors", f"{type(exc).__name__}: {exc}")
+            except Exception:  # a bug must not silently stop loop detection: say so and go on with the next scan
+                self.counts["errors"] += 1
+                self._warn("errors", f"unexpected error while processing a scan:\n{traceback.format_exc()}")
 
     def _process(self, msg: PointCloud2) -> None:
         t0 = time.perf_counter()
@@ -177,7 +191,7 @@ class LoopClosureNode(Node):
 
     def _publish_diagnostics(self) -> None:
         latency = Timing.from_seconds(list(self.latencies))
-        problems = self.counts["malformed"] + self.counts["rejected"] + self.scans.dropped
+        problems = self.counts["malformed"] + self.counts["rejected"] + self.counts["errors"] + self.scans.dropped
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
             name=f"{self.get_name()}: loop closure detector",
@@ -190,6 +204,7 @@ class LoopClosureNode(Node):
             "scans_dropped_queue_full": self.scans.dropped,
             "scans_malformed": self.counts["malformed"],
             "scans_rejected": self.counts["rejected"],
+            "errors": self.counts["errors"],
             "keyframes": self.counts["keyframes"],
             "loop_closures": self.counts["loops"],
             "database_size": len(self.detector.database),
@@ -210,14 +225,19 @@ class LoopClosureNode(Node):
         with self._save_lock:
             self.detector.save()
 
-    def shutdown(self) -> None:
-        """Stop the worker after the scan in hand, then save the database."""
+    def shutdown(self) -> bool:
+        """Stop the worker after the scan in hand, then save the database; False when the save failed."""
         self._running = False
         self.scans.close()
         self.worker.join(timeout=30)
-        self.save()
+        try:
+            self.save()
+        except LprError as exc:
+            self.get_logger().error(f"could not save the keyframe database: {exc}")
+            return False
         if self.database_path:
             self.get_logger().info(f"saved {len(self.detector.database)} keyframes to {self.database_path}")
+        return True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -230,16 +250,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    saved = False
     try:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.shutdown()
+        saved = node.shutdown()
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return 0 if saved else 1
 
 
 if __name__ == "__main__":

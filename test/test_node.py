@@ -111,6 +111,7 @@ def test_remapped_points_topic_and_params_file_with_override(ros_domain, node_fa
         (["-p", "distance_threshold:=-0.5"], "distance_threshold must be positive"),
         (["-p", "checkpoint:=/nonexistent/model.pt"], "checkpoint '/nonexistent/model.pt' does not exist"),
         (["-p", "preprocessing.max_range_m:=-1.0"], "max_range_m"),
+        (["-p", "top_k:=many"], "parameter top_k"),
     ],
 )
 def test_bad_parameters_stop_the_node_with_one_clear_message(ros_domain, args, message):
@@ -118,6 +119,13 @@ def test_bad_parameters_stop_the_node_with_one_clear_message(ros_domain, args, m
     assert result.returncode != 0
     assert message in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_mistyped_parameter_is_reported_not_silently_ignored(node_factory):
+    node = node_factory("-p", "exclusion_window:=15.0")
+    assert node.wait_for_output("listening on"), node.output()
+    assert "ignoring unknown parameter(s) exclusion_window" in node.output()
+    assert "exclusion window 30.0 s" in node.output()
 
 
 def malformed_clouds(scan: Scan) -> dict[str, object]:
@@ -229,6 +237,24 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
     finally:
         c.close()
     assert second.stop() == 0
+
+
+def test_a_failing_save_is_reported_and_detection_goes_on(node_factory, client, kitti_scans, tmp_path):
+    folder = tmp_path / "maps"
+    folder.mkdir()
+    node = node_factory("-p", RELIABLE, "-p", f"database_path:={folder / 'keyframes.npz'}", "-p", "autosave_period_s:=0.3")
+    assert client.wait_for_subscriber(), node.output()
+    folder.rmdir()
+    folder.write_text("a file where the database's folder was")  # saving cannot work any more
+    sent = publish_laps(client, kitti_scans, laps=2, start_ns=0)
+    diag = client.wait_until(lambda d: d["scans_processed"] == str(sent) and int(d["errors"]) > 0, timeout=60)
+    assert int(diag["errors"]) > 0 and diag["scans_processed"] == str(sent), node.output()
+    deadline = time.monotonic() + 10
+    while len(client.loops) < len(kitti_scans) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(client.loops) == len(kitti_scans)  # loops are still found and published
+    assert node.stop() == 1  # and the failed final save is an error exit, with the reason logged
+    assert "could not save the keyframe database" in node.output()
 
 
 def test_corrupt_database_is_kept_aside_and_the_node_starts_empty(node_factory, tmp_path):

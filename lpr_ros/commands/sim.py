@@ -75,5 +75,7 @@ def summary(drive: Drive, stats: BagWriteStats, storage: str, tum: Path, wall_s:
         f"{SIM_PROTOCOL.exclusion_window_s:g} s older). Odometry strays up to {drift:.1f} m from ground truth "
         f"({100 * drift / max(drive.path_length_m, 1e-9):.1f} % of distance). Wrote {stats.path} ({storage}, "
         f"{stats.messages} messages, {stats.size_bytes / 1e6:.0f} MB) and {tum}, in {wall_s:.1f} s "
-        f"({len(drive) / wall_s:.2f} scans/s)."
+        f"({len(drive) / wall_s:.2f} scans/s). The drive lasts {len(drive) * drive.sensor.sweep_s:.0f} s: replay it with "
+        f"`lpr replay {stats.path} -p exclusion_window_s={SIM_PROTOCOL.exclusion_window_s:g}` (the node's default 30 s "
+        "window suits real drives)."
     )
