@@ -81,6 +81,9 @@ def test_the_live_node_reports_what_replay_reports(drive_dir, ros_domain, tmp_pa
     replay = read_candidates_csv(tmp_path / "replay.csv")
     assert len(live) == len(replay) > 0
     np.testing.assert_allclose(np.array([r[:5] for r in live]), np.array(replay), rtol=0, atol=1e-6)
+    stamps, _ = read_tum(drive_dir / "poses.tum")
+    live_scores = scores_of(live, drive_dir, stamps)  # what the node published, against the ground truth
+    assert live_scores.false_positives == 0 and live_scores.true_positives == len(live), live_scores.text()
 
 
 def test_an_mcap_bag_gives_the_same_candidates(drive_dir, tmp_path):
