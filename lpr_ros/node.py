@@ -35,7 +35,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from lpr_core.config import NODE_PARAMS, DetectorConfig, model_defaults
 from lpr_core.detector import LOOP_FIELDS, LoopCandidate, LoopClosureDetector, ScanResult
-from lpr_core.errors import LprError, MessageFormatError
+from lpr_core.errors import ConfigError, LprError, MessageFormatError
 from lpr_core.queueing import LatestQueue, PoseBuffer
 from lpr_core.timing import Timing
 from msg_adapters.odometry import odometry_to_pose
@@ -53,12 +53,23 @@ def loop_closure_message(candidate: LoopCandidate) -> Float64MultiArray:
     return msg
 
 
+def _node_params(params: dict[str, Any]) -> tuple[int, float]:
+    """queue_size and diagnostics_period_s, checked like the detector's parameters."""
+    try:
+        queue_size, period = int(params["queue_size"]), float(params["diagnostics_period_s"])
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"queue_size must be an integer and diagnostics_period_s a number: {exc}") from exc
+    if queue_size < 1 or period <= 0:
+        raise ConfigError(f"queue_size must be >= 1 and diagnostics_period_s > 0 (got {queue_size}, {period})")
+    return queue_size, period
+
+
 class LoopClosureNode(Node):
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__("loop_closure_node", **node_kwargs)
         params = self._declare_parameters()
         self.config = DetectorConfig.from_params(params)
-        self.queue_size = int(params["queue_size"])
+        self.queue_size, diagnostics_period_s = _node_params(params)
         self.detector, note = LoopClosureDetector.open(self.config)
         if note:
             self.get_logger().warning(note)
@@ -81,7 +92,7 @@ class LoopClosureNode(Node):
         self.create_subscription(PointCloud2, "points", self._on_points, qos_profile_sensor_data,
                                  qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self.create_subscription(Odometry, "odom", self._on_odom, 50)
-        self.create_timer(float(params["diagnostics_period_s"]), self._publish_diagnostics)
+        self.create_timer(diagnostics_period_s, self._publish_diagnostics)
 
         self._running = True
         self._last_save = time.monotonic()

@@ -112,6 +112,7 @@ def test_remapped_points_topic_and_params_file_with_override(ros_domain, node_fa
         (["-p", "checkpoint:=/nonexistent/model.pt"], "checkpoint '/nonexistent/model.pt' does not exist"),
         (["-p", "preprocessing.max_range_m:=-1.0"], "max_range_m"),
         (["-p", "top_k:=many"], "parameter top_k"),
+        (["-p", "queue_size:=0"], "queue_size must be >= 1"),
     ],
 )
 def test_bad_parameters_stop_the_node_with_one_clear_message(ros_domain, args, message):
