@@ -12,11 +12,9 @@ count, sha256 of the arrays); read with allow_pickle=False, written atomically (
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
-import secrets
 import zipfile
 import zlib
 from collections.abc import Sequence
@@ -28,6 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from lpr_core.errors import ConfigError, DatabaseError
+from lpr_core.files import atomic_write
 
 FORMAT_NAME = "lpr_ros keyframe database"
 FORMAT_VERSION = 1
@@ -369,7 +368,8 @@ class KeyframeDatabase:
         }
         header_bytes = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
         try:
-            _write_atomic(path, {"header": header_bytes, **arrays})
+            with atomic_write(path) as f:
+                np.savez(f, header=header_bytes, **arrays)
         except OSError as exc:
             raise DatabaseError(f"could not save keyframe database {path}: {exc}; any previous file there is unchanged") from exc
 
@@ -454,28 +454,6 @@ def _digest(arrays: dict[str, np.ndarray]) -> str:
         h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
         h.update(a.tobytes())
     return h.hexdigest()
-
-
-def _write_atomic(path: Path, members: dict[str, np.ndarray]) -> None:
-    """Temporary file beside `path`, fsync, os.replace, fsync the directory: readers see the old or the new file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **members)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def _move_aside(path: Path) -> Path:

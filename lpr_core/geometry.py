@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lpr_core.errors import FileFormatError
+from lpr_core.files import atomic_write
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -44,14 +44,10 @@ def write_tum(path: str | Path, stamps_ns: np.ndarray, poses: np.ndarray) -> Non
     """Write a TUM trajectory atomically (temporary file, then rename)."""
     path = Path(path)
     rows = poses_to_tum(stamps_ns, poses)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
+    with atomic_write(path, "w") as f:
         for stamp_ns, row in zip(np.asarray(stamps_ns, dtype=np.int64).tolist(), rows, strict=True):
             sec, nsec = divmod(stamp_ns, 1_000_000_000)  # exact: the header stamps, not a float64 rounding of them
             f.write(f"{sec}.{nsec:09d} " + " ".join(f"{v:.9g}" for v in row[1:]) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

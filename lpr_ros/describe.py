@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import numpy as np
 
 from lpr_core.config import DetectorConfig
 from lpr_core.errors import FileFormatError
+from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import build_model
 from lpr_core.preprocess import Preprocessor
 from lpr_core.scan import Scan
@@ -50,11 +50,11 @@ def iter_scans(paths: list[Path], topic: str | None = None) -> Iterator[tuple[st
 
 
 def _bag_scans(path: Path, topic: str | None) -> Iterator[tuple[str, Scan]]:
-    from lpr_ros.replay import POINTCLOUD2, _points_connection, open_bag
+    from lpr_ros.replay import POINTCLOUD2, open_bag, points_connection
     from msg_adapters.pointcloud2 import pointcloud2_to_scan
 
     with open_bag(path) as reader:
-        connection = _points_connection(reader.connections, topic, path)
+        connection = points_connection(reader.connections, topic, path)
         for _, _, raw in reader.messages(connections=[connection]):
             scan = pointcloud2_to_scan(reader.deserialize(raw, POINTCLOUD2))
             yield f"{path}:{connection.topic}@{scan.stamp_ns}", scan
@@ -88,12 +88,6 @@ def write_descriptors(out: str | Path, descriptors: np.ndarray, names: list[str]
     out = Path(out)
     sidecar = {"model": config.model, "checkpoint": config.checkpoint, "rows": names, "shape": list(descriptors.shape),
                "preprocessing": config.preprocessing.digest()}
-    tmp = out.with_name(f".{out.name}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_write(out) as f:
         np.save(f, descriptors)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, out)
-    tmp_json = out.with_name(f".{out.name}.json.tmp")
-    tmp_json.write_text(json.dumps(sidecar, indent=1))
-    os.replace(tmp_json, out.with_name(out.name + ".json"))
+    atomic_write_text(out.with_name(out.name + ".json"), json.dumps(sidecar, indent=1))

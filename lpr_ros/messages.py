@@ -13,13 +13,14 @@ from msg_adapters.kit import MessageKit
 
 
 @cache
-def _message_class(type_name: str) -> type:
+def message_class(type_name: str) -> type:
+    """The rclpy message class of 'package/msg/Name'."""
     package, kind, name = type_name.split("/")
     return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
 def _new(type_name: str, **fields: Any) -> Any:
-    return _message_class(type_name)(**fields)
+    return message_class(type_name)(**fields)
 
 
 def rclpy_kit() -> MessageKit:

@@ -6,7 +6,6 @@ receives exactly what was recorded.
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -15,12 +14,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
+from lpr_ros.messages import message_class
 from lpr_ros.replay import open_bag
-
-
-def message_type(type_name: str) -> type:
-    package, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
 def play_bag(node: Node, bag: str | Path, rate: float = 1.0, topics: list[str] | None = None,
@@ -30,7 +25,7 @@ def play_bag(node: Node, bag: str | Path, rate: float = 1.0, topics: list[str] |
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     with open_bag(bag) as reader:
         connections = [c for c in reader.connections if topics is None or c.topic in topics]
-        publishers = {c.topic: (node.create_publisher(message_type(c.msgtype), c.topic, reliable), message_type(c.msgtype))
+        publishers = {c.topic: (node.create_publisher(message_class(c.msgtype), c.topic, reliable), message_class(c.msgtype))
                       for c in connections}
         start_wall = time.monotonic()
         start_bag: int | None = None

@@ -6,7 +6,6 @@ order, so a bag gives the candidates the node gives when it keeps up.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections import Counter
@@ -23,6 +22,7 @@ from tqdm import tqdm
 from lpr_core.config import DetectorConfig
 from lpr_core.detector import LoopCandidate, LoopClosureDetector
 from lpr_core.errors import LprError, MessageFormatError
+from lpr_core.files import atomic_write
 from lpr_core.queueing import PoseBuffer
 from msg_adapters.odometry import odometry_to_pose
 from msg_adapters.pointcloud2 import pointcloud2_to_scan
@@ -66,7 +66,7 @@ def replay_bag(bag: str | Path, config: DetectorConfig, topic: str | None = None
     """Run every PointCloud2 message of `topic` (found by type when None) through the detector."""
     detector = detector or LoopClosureDetector(config)
     with open_bag(bag) as reader:
-        points = _points_connection(reader.connections, topic, Path(bag))
+        points = points_connection(reader.connections, topic, Path(bag))
         odom = [c for c in reader.connections if c.msgtype == ODOMETRY]
         summary = ReplaySummary(str(bag), points.topic)
         poses = PoseBuffer()
@@ -116,7 +116,8 @@ def open_bag(bag: str | Path) -> Iterator[AnyReader]:
         reader.close()
 
 
-def _points_connection(connections: Iterable[Connection], topic: str | None, bag: Path) -> Connection:
+def points_connection(connections: Iterable[Connection], topic: str | None, bag: Path) -> Connection:
+    """The PointCloud2 connection to read: `topic`, or the bag's only PointCloud2 topic; BagError otherwise."""
     clouds = [c for c in connections if c.msgtype == POINTCLOUD2]
     if topic is not None:
         named = [c for c in connections if c.topic == topic]
@@ -139,15 +140,10 @@ def _progress(total: int, enabled: bool) -> tqdm:
 
 def write_candidates_csv(path: str | Path, candidates: Iterable[LoopCandidate]) -> None:
     """The contract's CSV (query_stamp,match_stamp,query_id,match_id,distance), written atomically."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
+    with atomic_write(path, "w") as f:
         f.write(CSV_HEADER + "\n")
         for c in candidates:
             f.write(f"{c.query_stamp:.9f},{c.match_stamp:.9f},{c.query_id},{c.match_id},{c.distance:.9g}\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def read_candidates_csv(path: str | Path) -> list[tuple[float, float, int, int, float]]:

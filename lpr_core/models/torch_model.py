@@ -8,7 +8,6 @@ checkpoint of another model, other parameters or another preprocessing is refuse
 from __future__ import annotations
 
 import json
-import os
 import pickle
 from abc import abstractmethod
 from collections.abc import Sequence
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 
 from lpr_core.errors import ConfigError
+from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models.base import DescriptorModel, ModelParams, l2_distance
 from lpr_core.preprocess import PreparedScan, PreprocessConfig
 
@@ -88,13 +88,9 @@ class TorchDescriptorModel(DescriptorModel):
     def save_checkpoint(self, path: str | Path, training_data: str = "", metrics: dict[str, float] | None = None) -> None:
         """Write the state dict and its JSON sidecar, each atomically (temporary file, then rename)."""
         path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(self.network.state_dict(), tmp)
-        os.replace(tmp, path)
-        sidecar = path.with_name(path.name + ".json")
-        tmp_json = sidecar.with_name(f".{sidecar.name}.tmp")
-        tmp_json.write_text(json.dumps(self.sidecar(training_data, metrics), indent=1))
-        os.replace(tmp_json, sidecar)
+        with atomic_write(path) as f:
+            torch.save(self.network.state_dict(), f)
+        atomic_write_text(path.with_name(path.name + ".json"), json.dumps(self.sidecar(training_data, metrics), indent=1))
         self.checkpoint = str(path)
 
     def load_checkpoint(self, path: str | Path) -> None:
