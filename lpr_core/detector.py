@@ -20,7 +20,6 @@ from lpr_core.models import DescriptorModel, build_model
 from lpr_core.preprocess import Preprocessor
 from lpr_core.scan import Scan
 
-STAGES = ("preprocess", "describe", "query")
 # The loop_closures message (std_msgs/Float64MultiArray): data[i] is LOOP_FIELDS[i]; the first two as LIO-SAM reads them.
 LOOP_FIELDS = ("query_stamp", "match_stamp", "query_id", "match_id", "distance", "yaw_rad")
 

@@ -104,9 +104,9 @@ def run_live(bag: Path, csv: Path, log: Path, scans: int) -> list[tuple[float, f
     from lpr_ros.live import NodeProcess, RosClient
     from lpr_ros.player import play_bag
 
-    ros_args = [f"-p exclusion_window_s:={DEMO_PARAMS['exclusion_window_s']}",
-                "-p qos_overrides./points.subscription.reliability:=reliable"]
-    node = NodeProcess([a for arg in ros_args for a in arg.split(" ", 1)], log)
+    ros_args = ["-p", f"exclusion_window_s:={DEMO_PARAMS['exclusion_window_s']}",
+                "-p", "qos_overrides./points.subscription.reliability:=reliable"]
+    node = NodeProcess(ros_args, log)
     client = RosClient(node_name="lpr_demo_player")
     try:
         if not client.wait_for_subscriber(60):
@@ -132,17 +132,19 @@ def scores(rows: list[tuple[float, float, int, int, float]], keyframe_stamps_ns:
     return score_candidates(pairs, np.array(keyframe_stamps_ns), stamps, positions, SIM_PROTOCOL)
 
 
-def _figure() -> tuple[Figure, Axes]:
+def _figure(panels: int = 1) -> tuple[Figure, list[Axes]]:
+    """A figure of `panels` side by side; the first is a map (equal axes, metres)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    fig, axes = plt.subplots(1, panels, figsize=(7 * panels, 7), dpi=110, squeeze=False)
+    ax = axes[0][0]
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    return fig, ax
+    return fig, list(axes[0])
 
 
 def plot_trajectory(positions: np.ndarray, stamps: np.ndarray, path: Path) -> None:
@@ -150,13 +152,14 @@ def plot_trajectory(positions: np.ndarray, stamps: np.ndarray, path: Path) -> No
     from lpr_core.evaluation import revisit_mask
 
     mask = revisit_mask(positions, stamps, SIM_PROTOCOL)
-    fig, ax = _figure()
+    fig, (ax,) = _figure()
     ax.plot(positions[:, 0], positions[:, 1], "-", color="0.6", lw=1, label="drive")
     ax.plot(positions[0, 0], positions[0, 1], "ko", label="start")
     ax.scatter(positions[mask, 0], positions[mask, 1], s=8, c="tab:orange",
                label=f"revisit frames ({int(mask.sum())}, within {SIM_PROTOCOL.tp_radius_m:g} m of a frame "
                      f">{SIM_PROTOCOL.exclusion_window_s:g} s older)")
-    ax.set_title(f"simulated drive: {len(positions)} scans, {_length(positions):.0f} m")
+    length = float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
+    ax.set_title(f"simulated drive: {len(positions)} scans, {length:.0f} m")
     ax.legend(loc="best", fontsize=8)
     fig.savefig(path, bbox_inches="tight")
 
@@ -165,15 +168,7 @@ def plot_loops(positions: np.ndarray, stamps: np.ndarray, rows: list[tuple[float
                path: Path) -> None:
     """Left: the drive with each accepted loop closure's query and match joined (green true, red false; a true
     one joins two nearly equal positions). Right: the matched frame against the query frame."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax, frames) = plt.subplots(1, 2, figsize=(14, 7), dpi=110)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
+    fig, (ax, frames) = _figure(2)
     ax.plot(positions[:, 0], positions[:, 1], "-", color="0.6", lw=1)
     stamps_s = stamps * 1e-9
     true = false = 0
@@ -193,10 +188,6 @@ def plot_loops(positions: np.ndarray, stamps: np.ndarray, rows: list[tuple[float
     frames.set_ylabel("matched frame")
     frames.set_title("which earlier frame each revisit matched")
     fig.savefig(path, bbox_inches="tight")
-
-
-def _length(positions: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
 
 
 if __name__ == "__main__":

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from lpr_ros.benchmarks import real_data_dir
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-REAL_DATA = REPO_ROOT.parent / "shared" / "data" / "real"
 
 # Every process that starts rclpy stays on localhost; each test that starts nodes gets its own domain.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -19,9 +20,11 @@ _domains = itertools.count()
 @pytest.fixture
 def real_data() -> Path:
     """../shared/data/real; the test skips when it is absent (a user's clone has no ../shared)."""
-    if not REAL_DATA.is_dir():
-        pytest.skip(f"real LiDAR data not found at {REAL_DATA} (it lives beside the repository, in ../shared)")
-    return REAL_DATA
+    found = real_data_dir()
+    if found is None:
+        pytest.skip(f"real LiDAR data not found at {REPO_ROOT.parent / 'shared/data/real'} (it lives beside the repository, "
+                    "in ../shared; or set LPR_REAL_DATA)")
+    return found
 
 
 @pytest.fixture
