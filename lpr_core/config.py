@@ -8,9 +8,7 @@ threshold among them, live once: in config/<model>.yaml.
 
 from __future__ import annotations
 
-import os
-import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +16,12 @@ import yaml
 
 from lpr_core.errors import ConfigError
 from lpr_core.preprocess import PreprocessConfig
+from lpr_core.resources import config_dir
+from lpr_core.typed import coerce, field_types
 
-PACKAGE = "lpr_ros"
 # Parameters of the live node only (queueing, diagnostics): `lpr replay` reads the same files and skips them.
 NODE_PARAMS: dict[str, Any] = {"queue_size": 5, "diagnostics_period_s": 1.0}
+NESTED = ("preprocessing", "model_params")  # DetectorConfig fields filled from dotted namespaces
 
 
 @dataclass(frozen=True)
@@ -29,9 +29,10 @@ class DetectorConfig:
     """Everything the LoopClosureDetector needs; built from flat parameters by from_params()."""
 
     model: str = "scan_context"
-    checkpoint: str = ""
+    checkpoint: str = ""  # learned models: "" the shipped checkpoint, "none" untrained weights, else a file
     device: str = "cpu"
-    distance_threshold: float = 0.0  # required: the model's config file gives it
+    num_threads: int = 2  # torch threads of a learned model: it must not starve the SLAM it serves
+    distance_threshold: float = 0.0  # the model's config file gives it (learned models: 0 = the checkpoint's calibrated one)
     exclusion_window_s: float = 30.0  # match only keyframes older than this, in message stamps
     top_k: int = 1  # at most this many loop candidates per query scan, best first
     keyframe_every_n: int = 1  # without odometry: every n-th scan is a keyframe
@@ -41,14 +42,18 @@ class DetectorConfig:
     database_path: str = ""  # load at start, save atomically on shutdown and every autosave period
     database_index: str = "kdtree"  # kdtree (incremental cKDTree + exact tail) or scan (exact matrix-vector search)
     autosave_period_s: float = 60.0  # 0: save on shutdown only
+    camera_slop_s: float = 0.05  # camera models: a scan pairs with the image nearest in stamp within this
+    camera_extrinsic: tuple[float, ...] = ()  # camera pose in the LiDAR frame: x y z roll pitch yaw, or a 3x4 Tr_velo_to_cam
     preprocessing: PreprocessConfig = field(default_factory=PreprocessConfig)
     model_params: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> DetectorConfig:
         """Validate flat parameters (unknown names are refused, not ignored) into a DetectorConfig."""
-        model = str(params.get("model", cls.model))
-        scalars = {f.name: f for f in fields(cls) if f.name not in ("preprocessing", "model_params")}
+        model = params.get("model", cls.model)
+        if not isinstance(model, str):
+            raise ConfigError(f"parameter model must be a model name, not {model!r}")
+        scalars = {name: kind for name, kind in field_types(cls).items() if name not in NESTED}
         values: dict[str, Any] = {}
         pre: dict[str, Any] = {}
         model_params: dict[str, Any] = {}
@@ -57,11 +62,7 @@ class DetectorConfig:
             if name in NODE_PARAMS:
                 continue
             if name in scalars:
-                default = getattr(cls, name)
-                try:
-                    values[name] = type(default)(value)
-                except (TypeError, ValueError) as exc:
-                    raise ConfigError(f"parameter {name}: cannot use {value!r} as {type(default).__name__}") from exc
+                values[name] = coerce(value, scalars[name], name)
             elif head == "preprocessing" and rest:
                 pre[rest] = value
             elif head == model and rest:
@@ -73,10 +74,12 @@ class DetectorConfig:
         return config
 
     def validate(self) -> None:
-        from lpr_core.models import model_class
+        from lpr_core.models import UNTRAINED, model_class
 
         cls = model_class(self.model)
-        if not self.distance_threshold > 0:
+        cls.check_preprocessing(cls.Params.from_dict(self.model, self.model_params), self.preprocessing)
+        learned = cls.needs_checkpoint
+        if self.distance_threshold < 0 or (not learned and self.distance_threshold == 0):
             raise ConfigError(f"distance_threshold must be positive (got {self.distance_threshold}); "
                               f"config/{self.model}.yaml gives the model's default")
         if self.exclusion_window_s < 0:
@@ -87,17 +90,29 @@ class DetectorConfig:
             raise ConfigError("keyframe_distance_m, keyframe_rotation_deg and autosave_period_s must be >= 0")
         if self.database_index not in ("kdtree", "scan"):
             raise ConfigError(f"database_index must be kdtree or scan, not {self.database_index!r}")
-        if cls.needs_checkpoint and not self.checkpoint:
-            raise ConfigError(f"model {self.model} needs a trained checkpoint: set the checkpoint parameter")
-        if self.checkpoint and not Path(self.checkpoint).is_file():
+        if self.num_threads < 1:
+            raise ConfigError(f"num_threads must be >= 1 (got {self.num_threads})")
+        if self.camera_slop_s < 0:
+            raise ConfigError(f"camera_slop_s must be >= 0 (got {self.camera_slop_s})")
+        if self.camera_extrinsic:
+            from lpr_core.geometry import parse_extrinsic
+
+            parse_extrinsic(self.camera_extrinsic, "camera_extrinsic")
+        if self.checkpoint not in ("", UNTRAINED) and not Path(self.checkpoint).is_file():
             raise ConfigError(f"checkpoint {self.checkpoint!r} does not exist")
+        if learned:
+            from lpr_core.models import resolve_checkpoint
+
+            resolve_checkpoint(self.model, self.checkpoint)  # no shipped checkpoint: says how to get one
+        elif self.checkpoint == UNTRAINED:
+            raise ConfigError(f"model {self.model} is training-free: leave checkpoint empty")
 
 
 def _other_model_namespaces(model: str) -> set[str]:
     """Namespaces of models other than the running one: a shared params file may carry them; they are ignored."""
-    from lpr_core.models import MODELS, PLANNED
+    from lpr_core.models import REGISTRY
 
-    return (set(MODELS) | set(PLANNED)) - {model}
+    return set(REGISTRY) - {model}
 
 
 def flatten(mapping: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -129,26 +144,6 @@ def read_params_file(path: str | Path) -> dict[str, Any]:
             raise ConfigError(f"params file {path}: entry {node!r} has no 'ros__parameters' mapping")
         params.update(flatten(entry["ros__parameters"]))
     return params
-
-
-def config_dir() -> Path:
-    """Where config/<model>.yaml live: $LPR_CONFIG_DIR, the source tree's config/ when running from a checkout,
-    else the installed share/lpr_ros/config (ament index, or this Python prefix)."""
-    source_root = Path(__file__).resolve().parents[1]
-    candidates = [Path(os.environ["LPR_CONFIG_DIR"])] if os.environ.get("LPR_CONFIG_DIR") else []
-    if (source_root / "package.xml").is_file():
-        candidates.append(source_root / "config")
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        candidates.append(Path(get_package_share_directory(PACKAGE)) / "config")
-    except (ImportError, LookupError, OSError, ValueError):  # not installed through ament, or no AMENT_PREFIX_PATH
-        pass
-    candidates.append(Path(sys.prefix) / "share" / PACKAGE / "config")
-    for candidate in candidates:
-        if candidate.is_dir():
-            return candidate
-    raise ConfigError(f"no lpr_ros config directory found (looked in {', '.join(map(str, candidates))})")
 
 
 def model_defaults(model: str) -> dict[str, Any]:

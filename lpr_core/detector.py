@@ -9,15 +9,17 @@ faster than real time gives what the live node gave.
 
 from __future__ import annotations
 
+import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from lpr_core.config import DetectorConfig
 from lpr_core.database import DatabaseSchema, KeyframeDatabase, open_database
-from lpr_core.models import DescriptorModel, build_model
-from lpr_core.preprocess import Preprocessor
+from lpr_core.errors import ConfigError
+from lpr_core.models import DescriptorModel, load_model
 from lpr_core.scan import Scan
 
 # The loop_closures message (std_msgs/Float64MultiArray): data[i] is LOOP_FIELDS[i]; the first two as LIO-SAM reads them.
@@ -93,24 +95,39 @@ class KeyframePolicy:
         self.last_pose = pose
 
 
+def _stderr(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr)
+
+
+def distance_threshold(config: DetectorConfig, model: DescriptorModel) -> float:
+    """The threshold a candidate's descriptor distance must stay under: the configured one, or (0 configured)
+    the one calibrated on validation data and recorded in the learned model's checkpoint."""
+    if config.distance_threshold > 0:
+        return config.distance_threshold
+    calibrated = getattr(model, "calibrated_threshold", None)
+    if calibrated is None:
+        raise ConfigError(f"model {model.name} has no calibrated distance_threshold in its checkpoint "
+                          f"({getattr(model, 'weights', None) or 'no weights'}): set distance_threshold")
+    return calibrated
+
+
 class LoopClosureDetector:
     """Keyframe database + model + preprocessing, configured by one DetectorConfig."""
 
-    def __init__(self, config: DetectorConfig, database: KeyframeDatabase | None = None) -> None:
+    def __init__(self, config: DetectorConfig, database: KeyframeDatabase | None = None,
+                 model: DescriptorModel | None = None, warn: Callable[[str], None] = _stderr) -> None:
         self.config = config
-        self.model: DescriptorModel = build_model(config.model, config.model_params, config.preprocessing, config.device)
-        if config.checkpoint:
-            self.model.load_checkpoint(config.checkpoint)
-        self.preprocessor = Preprocessor(config.preprocessing)
+        self.model: DescriptorModel = load_model(config, warn) if model is None else model
+        self.threshold = distance_threshold(config, self.model)
         self.policy = KeyframePolicy(config)
         self.use_database(database if database is not None else KeyframeDatabase(self.schema(), index=config.database_index))
 
     @classmethod
-    def open(cls, config: DetectorConfig) -> tuple[LoopClosureDetector, str | None]:
+    def open(cls, config: DetectorConfig, warn: Callable[[str], None] = _stderr) -> tuple[LoopClosureDetector, str | None]:
         """A detector with the database at config.database_path loaded (empty when the file does not exist).
         A corrupt file is moved aside and the detector starts empty: the returned note says so. A database of
         another model or preprocessing raises DatabaseError rather than being discarded."""
-        detector = cls(config)
+        detector = cls(config, warn=warn)
         if not config.database_path:
             return detector, None
         database, note = open_database(config.database_path, detector.schema(), index=config.database_index)
@@ -143,17 +160,17 @@ class LoopClosureDetector:
         if not self.policy.is_keyframe(pose):
             return ScanResult()
         result = ScanResult()
+        if self.model.needs_camera and scan.camera is None:
+            result.rejected = f"model {self.model.name} needs a camera image with the scan, and none arrived"
+            return result
         t0 = time.perf_counter()
-        prepared = self.preprocessor(scan)
+        prepared = self.model.prepare(scan)
         t1 = time.perf_counter()
         result.seconds["preprocess"] = t1 - t0
         if len(prepared.points) < self.config.min_points:
             invalid = f", {scan.dropped_invalid} NaN/inf dropped" if scan.dropped_invalid else ""
             result.rejected = (f"only {len(prepared.points)} valid points after preprocessing "
                                f"(min_points is {self.config.min_points}; {len(scan)} decoded{invalid})")
-            return result
-        if self.model.needs_camera and scan.camera is None:
-            result.rejected = f"model {self.model.name} needs a camera image with the scan, and none arrived"
             return result
         descriptor = self.model.describe([prepared])[0]
         key = self.model.key(descriptor[None])[0]
@@ -185,7 +202,7 @@ class LoopClosureDetector:
         order = np.argsort(distances, kind="stable")
         candidates = []
         for i in order[: self.config.top_k]:
-            if distances[i] >= self.config.distance_threshold:
+            if distances[i] >= self.threshold:
                 break
             m = matches[i]
             yaw = float(yaws[i]) if yaws is not None else float("nan")

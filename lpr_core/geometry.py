@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from lpr_core.errors import FileFormatError
+from lpr_core.errors import ConfigError, FileFormatError
 from lpr_core.files import atomic_write
 
 
@@ -22,6 +22,33 @@ def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def yaw_pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     """4x4 transform at (x, y, z) turned by yaw (radians) about +z."""
     return make_pose(Rotation.from_euler("z", yaw).as_matrix(), np.array([x, y, z]))
+
+
+def parse_extrinsic(values: tuple[float, ...] | list[float], name: str = "extrinsic") -> np.ndarray:
+    """The pose (4x4) of a target frame in the LiDAR frame, from an extrinsic parameter: 6 numbers
+    `x y z roll pitch yaw` (metres, radians; R = Rz(yaw) Ry(pitch) Rx(roll), as static_transform_publisher's
+    --x --y --z --roll --pitch --yaw), or 12 numbers, a row-major 3x4 matrix mapping LiDAR points into the target
+    frame (KITTI's Tr_velo_to_cam), whose inverse is that pose."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if not np.all(np.isfinite(v)):
+        raise ConfigError(f"{name}: every value must be a finite number, got {list(values)}")
+    if len(v) == 6:
+        return make_pose(Rotation.from_euler("xyz", v[3:]).as_matrix(), v[:3])
+    if len(v) == 12:
+        T = np.vstack([v.reshape(3, 4), [0.0, 0.0, 0.0, 1.0]])
+        R = T[:3, :3]
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-3) or np.linalg.det(R) <= 0:
+            raise ConfigError(f"{name}: the 3x4 matrix's left 3x3 block is not a rotation")
+        return invert_pose(T)
+    raise ConfigError(f"{name} takes 6 numbers (x y z roll pitch yaw) or 12 (a row-major 3x4 matrix), got {len(v)}")
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid 4x4 transform."""
+    inv = np.eye(4)
+    inv[:3, :3] = T[:3, :3].T
+    inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return inv
 
 
 def pose_yaw(T: np.ndarray) -> float:

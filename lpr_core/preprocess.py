@@ -1,4 +1,4 @@
-"""Scan preprocessing: range crop -> ground removal -> voxel grid -> fixed-size sampling -> normalisation.
+"""Scan preprocessing: range crop (and camera view) -> ground removal -> voxel grid -> fixed-size sampling -> normalisation.
 
 Each step is switched and sized per model (config/<model>.yaml, `preprocessing.*`). Randomness (RANSAC, random
 sampling) is seeded from the config seed and the scan stamp, so the same scan always gives the same points,
@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
 
 from lpr_core.errors import ConfigError
 from lpr_core.scan import CameraFrame, Scan
+from lpr_core.typed import from_values
 
 GroundRemoval = Literal["none", "ransac", "band"]
 Sampling = Literal["none", "random", "fps"]
@@ -40,6 +41,7 @@ class PreprocessConfig:
     voxel_size_m: float = 0.0
     sampling: Sampling = "none"
     num_points: int = 4096  # exactly this many points after sampling (raw-scan models: random with 20000)
+    crop_to_camera: bool = False  # keep only points that project into the scan's camera image (camera models)
     normalize: bool = False  # centre on the centroid and scale by max_range_m (or more, if needed) into [-1, 1]
     seed: int = 0
 
@@ -57,13 +59,7 @@ class PreprocessConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, object]) -> PreprocessConfig:
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ConfigError(f"unknown preprocessing parameter(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        defaults = cls()
-        typed = {k: type(getattr(defaults, k))(v) for k, v in values.items()}
-        return replace(defaults, **typed)
+        return from_values(cls, values, "preprocessing")
 
     def digest(self) -> str:
         """A short hash of every setting: databases and checkpoints record it to refuse mixing preprocessings."""
@@ -97,6 +93,10 @@ class Preprocessor:
         intensity = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float32)
 
         keep = crop_mask(points, c.min_range_m, c.max_range_m)
+        if c.crop_to_camera and scan.camera is not None:
+            from lpr_core.camera import project
+
+            keep &= project(points, scan.camera)[1]
         if c.ground_removal != "none":
             keep[keep] = ~ground_mask(points[keep], c, rng)
         points = points[keep]

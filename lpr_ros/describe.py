@@ -11,10 +11,9 @@ import numpy as np
 from lpr_core.config import DetectorConfig
 from lpr_core.errors import FileFormatError
 from lpr_core.files import atomic_write, atomic_write_text
-from lpr_core.models import build_model
-from lpr_core.preprocess import Preprocessor
+from lpr_core.io.readers import read_scan_file
+from lpr_core.models import load_model
 from lpr_core.scan import Scan
-from msg_adapters.readers import read_scan_file
 
 SCAN_SUFFIXES = (".bin", ".pcd")
 
@@ -63,16 +62,13 @@ def _bag_scans(path: Path, topic: str | None) -> Iterator[tuple[str, Scan]]:
 def describe_inputs(inputs: list[str], config: DetectorConfig, topic: str | None = None, batch: int = 16
                     ) -> tuple[np.ndarray, list[str]]:
     """N x D float32 descriptors (flattened) of every scan of the inputs, and the row names."""
-    model = build_model(config.model, config.model_params, config.preprocessing, config.device)
-    if config.checkpoint:
-        model.load_checkpoint(config.checkpoint)
-    preprocess = Preprocessor(config.preprocessing)
+    model = load_model(config)
     names: list[str] = []
     rows: list[np.ndarray] = []
     pending = []
     for name, scan in iter_scans(expand_inputs(inputs), topic):
         names.append(name)
-        pending.append(preprocess(scan))
+        pending.append(model.prepare(scan))
         if len(pending) >= batch:
             rows.append(model.describe(pending).reshape(len(pending), -1))
             pending = []

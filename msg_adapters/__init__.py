@@ -1,4 +1,4 @@
-"""ROS messages <-> lpr_core types (numpy), and readers for dataset files; imports without rclpy.
+"""ROS messages <-> lpr_core types (numpy); imports without rclpy. File readers live in lpr_core.io.
 
 Decoders are duck-typed: the same code reads rclpy messages and rosbags messages. Encoders take a
 MessageKit (msg_adapters.kit.rosbags_kit(), lpr_ros.messages.rclpy_kit()) naming the binding to build.
@@ -7,7 +7,6 @@ MessageKit (msg_adapters.kit.rosbags_kit(), lpr_ros.messages.rclpy_kit()) naming
 from msg_adapters.image import CameraIntrinsics, camera_info_to_intrinsics, image_to_rgb, intrinsics_to_camera_info, rgb_to_image
 from msg_adapters.odometry import odometry_to_pose, pose_to_odometry
 from msg_adapters.pointcloud2 import pointcloud2_to_scan, records_to_pointcloud2, scan_to_pointcloud2
-from msg_adapters.readers import read_scan_file
 
 __all__ = [
     "CameraIntrinsics",
@@ -17,7 +16,6 @@ __all__ = [
     "odometry_to_pose",
     "pointcloud2_to_scan",
     "pose_to_odometry",
-    "read_scan_file",
     "records_to_pointcloud2",
     "rgb_to_image",
     "scan_to_pointcloud2",

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 
 from lpr_core.errors import MessageFormatError
+from lpr_core.io.point_fields import DRIVER_LAYOUTS, FieldSpec, records_to_scan, scan_dtype
 from lpr_core.scan import Scan, stamp_to_ns
 from msg_adapters.kit import MessageKit
-from msg_adapters.point_fields import DRIVER_LAYOUTS, FieldSpec, records_to_scan, scan_dtype
 
 # sensor_msgs/PointField datatype constants -> numpy element type (byte order added from is_bigendian).
 POINTFIELD_TYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}

@@ -37,6 +37,13 @@ def test_the_shipped_params_file_loads_as_the_node_would(tmp_path):
     assert config.model == "scan_context" and config.exclusion_window_s == 30.0
 
 
+def test_integral_numbers_are_accepted_where_the_type_allows():
+    config = load_detector_config(overrides={"exclusion_window_s": 15, "top_k": 3.0, "scan_context.num_rings": 40})
+    assert config.exclusion_window_s == 15.0 and isinstance(config.exclusion_window_s, float)
+    assert config.top_k == 3 and isinstance(config.top_k, int)
+    assert config.model_params["num_rings"] == 40
+
+
 def test_node_only_parameters_are_accepted_by_replay():
     config = load_detector_config(overrides={"queue_size": 3, "diagnostics_period_s": 2.0})
     assert config.model == "scan_context"
@@ -46,13 +53,19 @@ def test_node_only_parameters_are_accepted_by_replay():
     ("overrides", "message"),
     [
         ({"model": "no_such_model"}, "unknown model 'no_such_model'"),
-        ({"model": "fgf_net"}, "not implemented yet"),
         ({"distance_threshold": 0.0}, "distance_threshold must be positive"),
         ({"distance_threshold": -1}, "distance_threshold must be positive"),
         ({"checkpoint": "/nonexistent/weights.pt"}, "checkpoint '/nonexistent/weights.pt' does not exist"),
         ({"exclusion_window": 15}, "unknown parameter 'exclusion_window'"),
         ({"preprocessing.voxel": 0.2}, "unknown preprocessing parameter"),
         ({"top_k": "many"}, "parameter top_k"),
+        ({"top_k": 1.5}, "parameter top_k must be an integer"),
+        ({"scan_context.num_rings": 20.5}, "parameter scan_context.num_rings must be an integer"),
+        ({"preprocessing.num_points": 4096.7}, "parameter preprocessing.num_points must be an integer"),
+        ({"preprocessing.normalize": "yes"}, "must be true or false"),
+        ({"preprocessing.sampling": "every_other"}, "must be one of"),
+        ({"preprocessing.normalize": True}, "normalised points would all fall in ring 0"),
+        ({"camera_extrinsic": [1.0, 2.0]}, "takes 6 numbers"),
     ],
 )
 def test_bad_parameters_are_refused_with_a_message_naming_them(overrides, message):

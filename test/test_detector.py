@@ -7,8 +7,8 @@ import pytest
 
 from lpr_core.config import load_detector_config
 from lpr_core.detector import LoopClosureDetector
+from lpr_core.io.readers import read_kitti_bin, read_kitti_poses, read_pcd
 from lpr_core.scan import Scan
-from msg_adapters.readers import read_kitti_bin, read_kitti_poses, read_pcd
 
 SECOND = 1_000_000_000
 

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from lpr_core.errors import MessageFormatError
 from lpr_core.geometry import yaw_pose
+from lpr_core.io.readers import read_kitti_calib, read_kitti_poses
 from lpr_ros.messages import rclpy_kit
 from msg_adapters.image import (
     CameraIntrinsics,
@@ -21,7 +22,6 @@ from msg_adapters.image import (
 )
 from msg_adapters.kit import MessageKit, rosbags_kit
 from msg_adapters.odometry import odometry_to_pose, pose_to_odometry
-from msg_adapters.readers import read_kitti_calib, read_kitti_poses
 
 STAMP_NS = 1_317_000_000_500_000_001
 

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lpr_core.io.readers import read_kitti_bin
 from lpr_core.scan import Scan
 from lpr_ros.live import NodeProcess, RosClient, run_node_to_exit
-from msg_adapters.readers import read_kitti_bin
 
 REPO = Path(__file__).resolve().parents[1]
 SECOND = 1_000_000_000

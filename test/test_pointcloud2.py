@@ -14,10 +14,10 @@ from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import PointCloud2
 
 from lpr_core.errors import MessageFormatError
+from lpr_core.io.point_fields import DRIVER_LAYOUTS
 from lpr_core.scan import Scan
 from lpr_ros.messages import rclpy_kit
 from msg_adapters.kit import MessageKit, rosbags_kit
-from msg_adapters.point_fields import DRIVER_LAYOUTS
 from msg_adapters.pointcloud2 import pointcloud2_to_scan, records_to_pointcloud2, scan_to_pointcloud2
 
 STAMP_NS = 1_700_000_000_123_456_789
@@ -220,7 +220,7 @@ def test_empty_cloud_decodes_to_an_empty_scan(kit: MessageKit) -> None:
 
 
 def test_msg_adapters_import_without_rclpy() -> None:
-    code = ("import sys, msg_adapters, msg_adapters.readers, msg_adapters.point_fields; "
+    code = ("import sys, msg_adapters, lpr_core.io.readers, lpr_core.io.point_fields; "
             "sys.exit('rclpy' in sys.modules or any(m.startswith('sensor_msgs') for m in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], check=False).returncode == 0
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from lpr_core.errors import ConfigError
+from lpr_core.io.readers import read_kitti_bin
 from lpr_core.preprocess import PreprocessConfig, Preprocessor, farthest_point_sampling, voxel_downsample
 from lpr_core.scan import Scan
-from msg_adapters.readers import read_kitti_bin
 
 
 @pytest.fixture

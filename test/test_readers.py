@@ -10,7 +10,7 @@ import pytest
 from PIL import Image as PilImage
 
 from lpr_core.errors import FileFormatError
-from msg_adapters.readers import (
+from lpr_core.io.readers import (
     kitti_camera,
     read_kitti_bin,
     read_kitti_calib,

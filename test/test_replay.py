@@ -112,10 +112,10 @@ def write_bag(path: Path, messages: list[tuple[str, object | bytes]]) -> None:
 
 
 def kitti_clouds(real_data) -> list[object]:
+    from lpr_core.io.readers import read_kitti_bin
     from lpr_core.scan import Scan
     from msg_adapters.kit import rosbags_kit
     from msg_adapters.pointcloud2 import scan_to_pointcloud2
-    from msg_adapters.readers import read_kitti_bin
 
     files = sorted((real_data / "kitti_odometry/sequences/00/velodyne").glob("00000[0-8].bin"))  # frames 0, 2, .. 8
     clouds = []

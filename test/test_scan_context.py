@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from lpr_core.io.readers import read_kitti_bin
 from lpr_core.models import build_model
 from lpr_core.models.scan_context import ScanContext
 from lpr_core.preprocess import PreprocessConfig, Preprocessor
 from lpr_core.scan import Scan
-from msg_adapters.readers import read_kitti_bin
 
 
 def make_model(**params: object) -> ScanContext:

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from lpr_core.errors import ConfigError
+from lpr_core.io.readers import read_kitti_bin
 from lpr_core.models.base import ModelParams
 from lpr_core.models.torch_model import TorchDescriptorModel
 from lpr_core.preprocess import PreprocessConfig, Preprocessor
 from lpr_core.scan import Scan
-from msg_adapters.readers import read_kitti_bin
 
 
 @dataclass(frozen=True)
@@ -61,17 +61,31 @@ def prepared(real_data):
 
 
 def trained_model(tmp_path, seed: int = 0) -> tuple[PointNetGeM, str]:
-    torch.manual_seed(seed)
+    """A model whose weights stand in for trained ones (drawn from `seed`), saved as a checkpoint."""
     model = PointNetGeM(PointNetParams(), PRE)
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.network.parameters():
+            p.copy_(torch.randn(p.shape, generator=generator) * 0.5)
     path = tmp_path / f"pointnet_{seed}.pt"
-    model.save_checkpoint(path, training_data="none (random weights)", metrics={"ar1": 0.0})
+    model.save_checkpoint(path, {"training_data": "none (random weights)", "metrics": {"ar1": 0.0}})
     return model, str(path)
 
 
 def test_without_weights_a_learned_model_refuses_to_describe(prepared):
     model = PointNetGeM(PointNetParams(), PRE)
-    with pytest.raises(ConfigError, match="no trained weights"):
+    with pytest.raises(ConfigError, match="no weights loaded"):
         model.describe(prepared[:1])
+
+
+def test_untrained_weights_are_the_same_on_every_run_and_enter_the_schema(tmp_path, prepared):
+    first, second = PointNetGeM(PointNetParams(), PRE), PointNetGeM(PointNetParams(), PRE)
+    first.use_untrained_weights()
+    second.use_untrained_weights()
+    np.testing.assert_array_equal(first.describe(prepared), second.describe(prepared))
+    _, path = trained_model(tmp_path)
+    second.load_checkpoint(path)
+    assert first.schema_digest() != second.schema_digest()  # a database of other weights is refused
 
 
 def test_batched_descriptors_equal_one_by_one_and_ignore_point_order(tmp_path, prepared):

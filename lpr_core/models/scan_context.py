@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lpr_core.errors import ConfigError
 from lpr_core.models.base import DescriptorModel, ModelParams
-from lpr_core.preprocess import PreparedScan
+from lpr_core.preprocess import PreparedScan, PreprocessConfig
 
 NO_POINT = -1000.0  # marks empty bins while taking the maximum (as in the reference), then set to 0
 
@@ -31,6 +32,13 @@ class ScanContext(DescriptorModel):
     name = "scan_context"
     Params = ScanContextParams
     params: ScanContextParams
+
+    @classmethod
+    def check_preprocessing(cls, params: ModelParams, p: PreprocessConfig) -> None:
+        super().check_preprocessing(params, p)
+        if p.normalize:
+            raise ConfigError("scan_context bins metric ranges and heights: preprocessing.normalize must be false "
+                              "(normalised points would all fall in ring 0)")
 
     @property
     def descriptor_shape(self) -> tuple[int, ...]:

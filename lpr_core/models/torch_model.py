@@ -1,19 +1,26 @@
-"""What the learned models share: batched torch inference on CPU or CUDA, and checkpoints.
+"""What the learned models share: batched torch inference on CPU or CUDA, one batching path, and checkpoints.
+
+`to_tensors(batch)` turns prepared scans into the network's keyword inputs; training and inference both call it,
+so their inputs cannot drift. `embed(inputs)` runs the network.
 
 A checkpoint is a state dict (`torch.load(..., weights_only=True)`: nothing is unpickled) plus a JSON sidecar
-`<file>.json` naming the model, its parameters, its preprocessing, the training data and the metrics. A
-checkpoint of another model, other parameters or another preprocessing is refused with a message naming both.
+`<file>.json` naming the model, its parameters, its preprocessing, and how it was trained (command, commit, data,
+steps, seed, wall time, validation figures, the calibrated distance_threshold). A checkpoint of another model,
+other parameters or another preprocessing is refused with a message naming the difference. The sha256 of the
+state-dict file becomes part of the keyframe database's schema digest, so a database built with other weights is
+refused. `checkpoint: none` gives untrained weights, initialised from a fixed seed so they are reproducible.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pickle
 from abc import abstractmethod
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -22,6 +29,9 @@ from lpr_core.errors import ConfigError
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models.base import DescriptorModel, ModelParams, l2_distance
 from lpr_core.preprocess import PreparedScan, PreprocessConfig
+
+UNTRAINED = "none"  # the checkpoint value that asks for untrained weights
+INIT_SEED = 0  # untrained weights are drawn from this seed: the same on every run
 
 
 def torch_device(name: str) -> torch.device:
@@ -35,24 +45,73 @@ def torch_device(name: str) -> torch.device:
     return device
 
 
+def file_digest(path: str | Path) -> str:
+    """sha256 of a file's bytes (first 16 hex digits)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def read_sidecar(path: str | Path) -> dict[str, Any]:
+    """The JSON sidecar of a checkpoint file (<file>.json)."""
+    path = Path(path)
+    sidecar_path = path.with_name(path.name + ".json")
+    try:
+        sidecar = json.loads(sidecar_path.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"checkpoint {path} has no sidecar {sidecar_path} (model, parameters, preprocessing)") from exc
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"checkpoint sidecar {sidecar_path} is unreadable: {exc}") from exc
+    if not isinstance(sidecar, dict):
+        raise ConfigError(f"checkpoint sidecar {sidecar_path} is not a JSON object")
+    return sidecar
+
+
 class TorchDescriptorModel(DescriptorModel):
-    """A DescriptorModel whose descriptor is a torch network's output (also its search key; L2 distance)."""
+    """A DescriptorModel whose descriptor is a torch network's output (also its search key; L2 distance).
+
+    Subclasses give build_network(), descriptor_dim and, where their inputs are more than `points`, to_tensors().
+    Their Params carry `input_points`, the point count the network was built for."""
 
     needs_checkpoint = True
+    normalized_input: ClassVar[bool] = True  # the network expects points scaled into [-1, 1] (preprocessing.normalize)
 
     def __init__(self, params: ModelParams, preprocessing: PreprocessConfig, device: str = "cpu") -> None:
         super().__init__(params, preprocessing, device)
         self.torch_device = torch_device(device)
-        self.network = self.build_network().to(self.torch_device).eval()
-        self.checkpoint: str | None = None
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(INIT_SEED)
+            network = self.build_network()
+        self.network = network.to(self.torch_device).eval()
+        self.weights: str | None = None  # the loaded checkpoint's path, UNTRAINED, or None before either
+        self._weights_digest = ""
+        self.sidecar_info: dict[str, Any] = {}
 
     @abstractmethod
     def build_network(self) -> torch.nn.Module:
         """The untrained network for self.params."""
 
+    @property
+    @abstractmethod
+    def descriptor_dim(self) -> int:
+        """Length of the descriptor."""
+
+    @classmethod
+    def check_preprocessing(cls, params: ModelParams, p: PreprocessConfig) -> None:
+        super().check_preprocessing(params, p)
+        if p.normalize != cls.normalized_input:
+            raise ConfigError(f"model {cls.name} takes {'normalised' if cls.normalized_input else 'metric'} points: "
+                              f"set preprocessing.normalize: {str(cls.normalized_input).lower()}")
+
     def to_tensors(self, batch: Sequence[PreparedScan]) -> dict[str, torch.Tensor]:
-        """Network inputs of a batch; the default is `points`: B x N x 3 (scans of equal size)."""
-        return {"points": torch.from_numpy(np.stack([s.points for s in batch]))}
+        """Network inputs of a batch (CPU tensors); the default is `points`: B x N x 3 (scans of equal size)."""
+        return {"points": torch.from_numpy(np.stack([s.points for s in batch]).astype(np.float32))}
+
+    def embed(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The network on to_tensors() output (moved to the model's device): B x descriptor_dim."""
+        return self.network(**{k: v.to(self.torch_device) for k, v in inputs.items()})
 
     @property
     def descriptor_shape(self) -> tuple[int, ...]:
@@ -63,16 +122,15 @@ class TorchDescriptorModel(DescriptorModel):
         return self.descriptor_dim
 
     @property
-    @abstractmethod
-    def descriptor_dim(self) -> int:
-        """Length of the descriptor."""
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.network.parameters())
 
     def describe(self, batch: Sequence[PreparedScan]) -> np.ndarray:
-        if self.checkpoint is None:
-            raise ConfigError(f"model {self.name} has no trained weights loaded (set the checkpoint parameter)")
-        inputs = {k: v.to(self.torch_device) for k, v in self.to_tensors(batch).items()}
+        if self.weights is None:
+            raise ConfigError(f"model {self.name} has no weights loaded (set the checkpoint parameter, or "
+                              f"checkpoint: {UNTRAINED} for untrained weights)")
         with torch.inference_mode():
-            out = self.network(**inputs)
+            out = self.embed(self.to_tensors(batch))
         return out.float().cpu().numpy().reshape(len(batch), self.descriptor_dim)
 
     def key(self, descriptors: np.ndarray) -> np.ndarray:
@@ -81,36 +139,55 @@ class TorchDescriptorModel(DescriptorModel):
     def distance(self, query: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, None]:
         return l2_distance(query, candidates)
 
-    def sidecar(self, training_data: str = "", metrics: dict[str, float] | None = None) -> dict[str, Any]:
-        return {"model": self.name, "params": asdict(self.params), "preprocessing": asdict(self.preprocessing),
-                "preprocessing_hash": self.preprocessing.digest(), "training_data": training_data, "metrics": metrics or {}}
+    def weights_digest(self) -> str:
+        return self._weights_digest
 
-    def save_checkpoint(self, path: str | Path, training_data: str = "", metrics: dict[str, float] | None = None) -> None:
+    def use_untrained_weights(self) -> None:
+        """Describe with the seeded initial weights (for shapes, timings and tests)."""
+        self.weights = UNTRAINED
+        self._weights_digest = f"untrained-seed{INIT_SEED}"
+        self.sidecar_info = {}
+
+    def sidecar(self, info: dict[str, Any] | None = None) -> dict[str, Any]:
+        """What the checkpoint's JSON sidecar records: identity, then `info` (training command, data, metrics...)."""
+        return {"model": self.name, "params": asdict(self.params), "preprocessing": asdict(self.preprocessing),
+                "preprocessing_hash": self.preprocessing.digest(), **(info or {})}
+
+    def save_checkpoint(self, path: str | Path, info: dict[str, Any] | None = None) -> None:
         """Write the state dict and its JSON sidecar, each atomically (temporary file, then rename)."""
         path = Path(path)
         with atomic_write(path) as f:
             torch.save(self.network.state_dict(), f)
-        atomic_write_text(path.with_name(path.name + ".json"), json.dumps(self.sidecar(training_data, metrics), indent=1))
-        self.checkpoint = str(path)
+        atomic_write_text(path.with_name(path.name + ".json"), json.dumps(self.sidecar(info), indent=1))
+        self.weights, self._weights_digest, self.sidecar_info = str(path), file_digest(path), dict(info or {})
 
     def load_checkpoint(self, path: str | Path) -> None:
         path = Path(path)
-        sidecar_path = path.with_name(path.name + ".json")
-        try:
-            sidecar = json.loads(sidecar_path.read_text())
-        except FileNotFoundError as exc:
-            raise ConfigError(f"checkpoint {path} has no sidecar {sidecar_path} (model, parameters, preprocessing)") from exc
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"checkpoint sidecar {sidecar_path} is unreadable: {exc}") from exc
+        sidecar = read_sidecar(path)
         mine = self.sidecar()
         for field, what in (("model", "model"), ("params", "parameters"), ("preprocessing_hash", "preprocessing")):
             if sidecar.get(field) != mine[field]:
-                raise ConfigError(f"checkpoint {path} was trained for {what} {sidecar.get(field)!r}; "
-                                  f"this node runs {mine[field]!r}")
+                raise ConfigError(f"checkpoint {path} was trained for {what} {_difference(sidecar.get(field), mine[field])}")
         try:
             state = torch.load(path, map_location=self.torch_device, weights_only=True)
             self.network.load_state_dict(state)
         except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
             raise ConfigError(f"checkpoint {path} is not a state dict of {self.name}: {str(exc).splitlines()[0]}") from exc
         self.network.eval()
-        self.checkpoint = str(path)
+        self.weights = str(path)
+        self._weights_digest = file_digest(path)
+        self.sidecar_info = {k: v for k, v in sidecar.items() if k not in mine}
+
+    @property
+    def calibrated_threshold(self) -> float | None:
+        """The distance_threshold calibrated on validation data when the checkpoint was trained, if recorded."""
+        value = self.sidecar_info.get("distance_threshold")
+        return float(value) if isinstance(value, (int, float)) and value > 0 else None
+
+
+def _difference(theirs: Any, mine: Any) -> str:
+    """'X; this run uses Y', naming only the differing keys when both are mappings."""
+    if isinstance(theirs, dict) and isinstance(mine, dict):
+        keys = sorted(k for k in set(theirs) | set(mine) if theirs.get(k) != mine.get(k))
+        return "; ".join(f"{k}={theirs.get(k)!r} (this run: {mine.get(k)!r})" for k in keys)
+    return f"{theirs!r}; this run uses {mine!r}"

@@ -10,12 +10,12 @@ from collections.abc import Callable
 
 import numpy as np
 
+from lpr_core.io.point_fields import DRIVER_LAYOUTS
 from lpr_core.scan import Scan
 from lpr_core.timing import time_calls
 from lpr_ros.benchmarks import BenchOptions, BenchRow, real_data_dir
 from lpr_ros.messages import rclpy_kit
 from msg_adapters.kit import rosbags_kit
-from msg_adapters.point_fields import DRIVER_LAYOUTS
 from msg_adapters.pointcloud2 import pointcloud2_to_scan, records_to_pointcloud2, scan_to_pointcloud2
 
 STAMP_NS = 1_700_000_000_000_000_000

@@ -10,7 +10,7 @@ import numpy as np
 
 from lpr_core.config import load_detector_config
 from lpr_core.detector import LoopClosureDetector
-from lpr_core.models import MODELS
+from lpr_core.models import UNTRAINED, available, model_class
 from lpr_core.scan import Scan
 from lpr_core.timing import Timing
 from lpr_ros.benchmarks import BenchOptions, BenchRow, real_data_dir
@@ -22,7 +22,7 @@ def benchmark_scan() -> tuple[Scan, str]:
     """The largest real KITTI scan available (about 125k points), else a simulated HDL-64 scan."""
     data = real_data_dir()
     if data is not None:
-        from msg_adapters.readers import read_kitti_bin
+        from lpr_core.io.readers import read_kitti_bin
 
         files = sorted((data / "kitti_odometry" / "sequences").glob("*/velodyne/*.bin"))
         best = max(files, key=lambda p: p.stat().st_size)
@@ -38,8 +38,11 @@ def run(options: BenchOptions) -> list[BenchRow]:
     database_size = 500 if options.quick else 3000
     rng = np.random.default_rng(options.seed)
     rows = []
-    for model in sorted(MODELS):
-        config = load_detector_config(model=model, overrides={"exclusion_window_s": 0.0})
+    for model in available():
+        if model_class(model).needs_camera:
+            continue  # camera models are timed by `lpr bench models` with images
+        weights = {"checkpoint": UNTRAINED, "distance_threshold": 1.0} if model_class(model).needs_checkpoint else {}
+        config = load_detector_config(model=model, overrides={"exclusion_window_s": 0.0, **weights})
         detector = LoopClosureDetector(config)
         # a database of realistic size: the same scan seen from many headings and offsets
         for i in range(database_size):
