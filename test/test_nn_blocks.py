@@ -1,0 +1,285 @@
+"""lpr_core.nn shared blocks against plain references (Python loops, scipy, formulas written out) on small inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lpr_core.errors import ConfigError
+from lpr_core.nn import neighbors
+from lpr_core.nn.neighbors import ball_query, gather_features, index_points, knn, knn_search, octant_search
+from lpr_core.nn.sampling import (
+    farthest_from_centroid,
+    farthest_point_sample,
+    fps_order,
+    fps_permutation,
+    fps_reorder,
+    random_sample,
+)
+
+RNG_SEED = 7
+
+
+def cloud(n: int, seed: int = RNG_SEED, dtype: np.dtype = np.float64) -> np.ndarray:
+    """A flat street-like cloud: wide in x, y, thin in z."""
+    return (np.random.default_rng(seed).normal(size=(n, 3)) * [20.0, 20.0, 2.0]).astype(dtype)
+
+
+def fps_loop(points: np.ndarray, m: int, start: int) -> np.ndarray:
+    """Textbook FPS: each pick the point whose distance to the picks so far is largest (first such index)."""
+    dist = np.full(len(points), np.inf)
+    picks = [start]
+    for _ in range(m - 1):
+        dist = np.minimum(dist, ((points - points[picks[-1]]) ** 2).sum(axis=1))
+        picks.append(int(np.argmax(dist)))
+    return np.array(picks)
+
+
+def knn_loop(q: np.ndarray, r: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per query point: all reference points sorted by (squared distance, index), the first k."""
+    d2s, idxs = [], []
+    for p in q:
+        d2 = [float(((p - x) ** 2).sum()) for x in r]
+        order = sorted(range(len(r)), key=lambda j: (d2[j], j))[:k]
+        idxs.append(order)
+        d2s.append([d2[j] for j in order])
+    return np.array(d2s), np.array(idxs)
+
+
+def octant_loop(q: np.ndarray, r: np.ndarray, radius: float, mode: str, own: np.ndarray) -> np.ndarray:
+    """PointSIFT cube_select written out: skip the point itself, keep the first strictly nearer/farther per octant."""
+    out = np.repeat(own[:, None], 8, axis=1)
+    for i, p in enumerate(q):
+        best = [None] * 8
+        for j, x in enumerate(r):
+            if j == own[i]:
+                continue
+            d = x - p
+            d2 = float((d * d).sum())
+            if d2 > radius * radius:
+                continue
+            o = 4 * int(d[0] > 0) + 2 * int(d[1] > 0) + int(d[2] > 0)
+            if best[o] is None or (d2 < best[o] if mode == "nearest" else d2 > best[o]):
+                best[o] = d2
+                out[i, o] = j
+    return out
+
+
+@pytest.fixture(params=["brute", "kdtree"])
+def search_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a neighbour test once through torch brute force and once through cKDTree."""
+    monkeypatch.setattr(neighbors, "BRUTE_FORCE_PAIRS", 1 << 40 if request.param == "brute" else 0)
+    return request.param
+
+
+# ---------------------------------------------------------------------------------------------------- sampling
+
+
+def test_fps_order_equals_textbook_fps_from_the_point_farthest_from_the_centroid():
+    points = cloud(600)
+    got = fps_order(points, 150)
+    assert got.dtype == np.int64 and got.shape == (150,)
+    assert got[0] == farthest_from_centroid(points)
+    np.testing.assert_array_equal(got, fps_loop(points, 150, int(got[0])))
+
+
+@pytest.mark.parametrize("quantised", [False, True])
+def test_fps_order_picks_the_same_points_in_the_same_order_whatever_the_input_order(quantised):
+    points = cloud(2000, seed=3)
+    if quantised:  # float16-stored keyframes: many exactly equal distances
+        points = np.round(points * 4) / 4
+    base = points[fps_order(points, 300)]
+    for seed in range(3):
+        perm = np.random.default_rng(seed).permutation(len(points))
+        np.testing.assert_array_equal(points[perm][fps_order(points[perm], 300)], base)
+
+
+def test_fps_order_on_a_real_scan_is_input_order_independent(real_data):
+    scan = np.fromfile(real_data / "kitti_object" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)[::12, :3]
+    base = scan[fps_order(scan, 1024)]
+    perm = np.random.default_rng(0).permutation(len(scan))
+    np.testing.assert_array_equal(scan[perm][fps_order(scan[perm], 1024)], base)
+    nearest_gap = np.sort(np.linalg.norm(base[:, None] - base[None], axis=-1), axis=1)[:, 1]
+    assert nearest_gap.min() > 0.0  # distinct points
+
+
+def test_fps_order_with_more_samples_than_points_lists_all_then_repeats():
+    points = cloud(5)
+    got = fps_order(points, 12)
+    np.testing.assert_array_equal(got[:5], fps_loop(points, 5, farthest_from_centroid(points)))
+    np.testing.assert_array_equal(got[5:10], got[:5])
+    np.testing.assert_array_equal(got[10:], got[:2])
+
+
+def test_fps_order_degenerate_clouds():
+    assert fps_order(np.zeros((1, 3)), 4).tolist() == [0, 0, 0, 0]
+    same = fps_order(np.ones((50, 3)), 20)  # all points equal: still 20 distinct indices
+    assert len(set(same.tolist())) == 20
+    two_places = np.repeat(np.array([[0.0, 0, 0], [5.0, 0, 0]]), 10, axis=0)
+    got = fps_order(two_places, 6)
+    assert len(set(got.tolist())) == 6 and {tuple(p) for p in two_places[got[:2]]} == {(0, 0, 0), (5, 0, 0)}
+
+
+def test_fps_order_refuses_bad_input():
+    with pytest.raises(ConfigError, match="NaN"):
+        fps_order(np.array([[0.0, 0, 0], [np.nan, 0, 0]]), 1)
+    with pytest.raises(ConfigError, match="shape"):
+        fps_order(np.zeros((0, 3)), 1)
+    with pytest.raises(ConfigError, match="m must be"):
+        fps_order(np.zeros((4, 3)), 0)
+
+
+def test_fps_reorder_puts_the_fps_sample_first_and_keeps_the_rest_in_order():
+    points = np.column_stack([cloud(300), np.arange(300.0)])  # an extra column travels with its point
+    got = fps_reorder(points, 40)
+    order = fps_order(points[:, :3], 40)
+    np.testing.assert_array_equal(got[:40], points[order])
+    rest = np.setdiff1d(np.arange(300), order)
+    np.testing.assert_array_equal(got[40:, 3], rest.astype(float))
+    assert sorted(fps_permutation(points, 40).tolist()) == list(range(300))
+
+
+def test_batched_torch_fps_equals_textbook_fps_per_cloud():
+    clouds = np.stack([cloud(400, seed=1), cloud(400, seed=2)])
+    got = farthest_point_sample(torch.from_numpy(clouds), 64)
+    assert got.shape == (2, 64) and got.dtype == torch.long
+    for b in range(2):
+        start = farthest_from_centroid(clouds[b])
+        np.testing.assert_array_equal(got[b].numpy(), fps_loop(clouds[b], 64, start))
+    np.testing.assert_array_equal(got[0].numpy(), fps_order(clouds[0], 64))
+
+
+def test_batched_torch_fps_degenerate_clouds():
+    same = farthest_point_sample(torch.ones(1, 30, 3), 10)
+    assert len(set(same[0].tolist())) == 10
+    few = farthest_point_sample(torch.from_numpy(cloud(3))[None], 7)
+    assert few[0, 3:6].tolist() == few[0, :3].tolist() and sorted(few[0, :3].tolist()) == [0, 1, 2]
+    assert farthest_point_sample(torch.zeros(2, 1, 3), 2).tolist() == [[0, 0], [0, 0]]
+    with pytest.raises(ConfigError, match="xyz"):
+        farthest_point_sample(torch.zeros(4, 3), 2)
+
+
+def test_random_sample_is_distinct_up_to_n_then_repeats_and_follows_the_generator():
+    a = random_sample(100, 30, torch.Generator().manual_seed(1))
+    assert len(set(a.tolist())) == 30 and int(a.max()) < 100
+    assert a.tolist() == random_sample(100, 30, torch.Generator().manual_seed(1)).tolist()
+    b = random_sample(5, 12)
+    assert set(b[:5].tolist()) == set(range(5)) and b.shape == (12,)
+
+
+# ---------------------------------------------------------------------------------------------------- neighbours
+
+
+def test_knn_equals_sorted_distances(search_path):
+    q, r = cloud(70, seed=1), cloud(300, seed=2)
+    d2, idx = knn_search(torch.from_numpy(q)[None], torch.from_numpy(r)[None], 9)
+    ref_d2, ref_idx = knn_loop(q, r, 9)
+    np.testing.assert_array_equal(idx[0].numpy(), ref_idx)
+    np.testing.assert_allclose(d2[0].numpy(), ref_d2, rtol=1e-12)
+
+
+def test_knn_on_a_grid_with_ties_is_nearest_first_then_lower_index(search_path):
+    grid = np.stack(np.meshgrid(np.arange(6.0), np.arange(6.0), np.arange(3.0), indexing="ij"), -1).reshape(-1, 3)
+    x = torch.from_numpy(grid)[None]
+    d2, idx = knn_search(x, x, 7)
+    ref_d2, _ = knn_loop(grid, grid, 7)
+    np.testing.assert_array_equal(d2[0].numpy(), ref_d2)  # same distances even where ties pick other points
+    assert (idx[0, :, 0] == torch.arange(len(grid))).all()  # self first
+    tied = d2[0, :, 1:] == d2[0, :, :-1]
+    assert (idx[0, :, 1:][tied] > idx[0, :, :-1][tied]).all()
+    # the chosen ties must be true distances of those points
+    np.testing.assert_array_equal(((grid[idx[0].numpy()] - grid[:, None]) ** 2).sum(-1), d2[0].numpy())
+
+
+def test_knn_self_index_puts_each_point_first_among_duplicates(search_path):
+    x = torch.zeros(2, 40, 3)
+    own = torch.arange(40).expand(2, 40)
+    idx = knn(x, x, 8, self_index=own)
+    assert (idx[..., 0] == own).all()
+    assert all(len(set(row.tolist())) == 8 for row in idx.reshape(-1, 8))
+
+
+def test_knn_with_fewer_points_than_k_repeats_what_it_found(search_path):
+    r = torch.from_numpy(cloud(5))[None]
+    q = torch.from_numpy(cloud(400, seed=9))[None]
+    idx = knn(q, r, 16)
+    _, ref = knn_loop(q[0].numpy(), r[0].numpy(), 5)
+    np.testing.assert_array_equal(idx[0].numpy(), ref[:, np.arange(16) % 5])
+    one = knn(q, r[:, :1], 3)
+    assert (one == 0).all() and one.shape == (1, 400, 3)
+
+
+def test_knn_float32_kdtree_matches_brute_force(monkeypatch):
+    q = torch.from_numpy(cloud(1000, seed=4, dtype=np.float32))[None]
+    monkeypatch.setattr(neighbors, "BRUTE_FORCE_PAIRS", 0)
+    fast = knn(q, q, 16)
+    monkeypatch.setattr(neighbors, "BRUTE_FORCE_PAIRS", 1 << 40)
+    assert (fast == knn(q, q, 16)).float().mean() > 0.999  # float32 vs float64 rounding may swap a near tie
+
+
+def test_ball_query_takes_neighbours_inside_the_radius_and_pads_with_the_nearest(search_path):
+    r = cloud(300, seed=5) / 10
+    q = r[:60]
+    got = ball_query(torch.from_numpy(q)[None], torch.from_numpy(r)[None], 0.6, 10)[0].numpy()
+    d2, idx = knn_loop(q, r, 10)
+    want = np.where(d2 <= 0.36, idx, idx[:, :1])
+    np.testing.assert_array_equal(got, want)
+    assert (got[:, 0] == np.arange(60)).all()
+    assert (want == want[:, :1]).sum() > 60 and (want != want[:, :1]).sum() > 60  # both cases occur
+
+
+@pytest.mark.parametrize("mode", ["nearest", "farthest"])
+def test_octant_search_equals_the_pointsift_loop(search_path, mode):
+    r = cloud(300, seed=6) / 20
+    own = np.arange(80)
+    got = octant_search(torch.from_numpy(r[:80])[None], torch.from_numpy(r)[None], 0.35, mode)[0].numpy()
+    want = octant_loop(r[:80], r, 0.35, mode, own)
+    np.testing.assert_array_equal(got, want)
+    assert (want == own[:, None]).any() and (want != own[:, None]).any()  # empty and filled octants both occur
+
+
+def test_octant_search_with_self_index_for_a_subset_and_a_radius_that_holds_nothing(search_path):
+    r = cloud(300, seed=8) / 20
+    own = np.random.default_rng(0).choice(300, 50, replace=False)
+    q = torch.from_numpy(r[own])[None]
+    got = octant_search(q, torch.from_numpy(r)[None], 0.3, "nearest", torch.from_numpy(own)[None])[0].numpy()
+    np.testing.assert_array_equal(got, octant_loop(r[own], r, 0.3, "nearest", own))
+    tiny = octant_search(q, torch.from_numpy(r)[None], 1e-9, "farthest", torch.from_numpy(own)[None])[0].numpy()
+    np.testing.assert_array_equal(tiny, np.repeat(own[:, None], 8, axis=1))
+
+
+def test_octant_search_puts_a_point_on_an_axis_in_the_lower_octant():
+    ref = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, -1], [1, 1, 1]]], dtype=torch.float64)
+    got = octant_search(ref[:, :1], ref, 2.0, "nearest")[0, 0].tolist()
+    # dx=1,dy=0,dz=0 -> 4; dy=1 -> 2; dz=-1 -> 0; (1,1,1) -> 7; others empty -> itself (0)
+    assert got == [3, 0, 2, 0, 1, 0, 0, 4]
+
+
+def test_neighbour_searches_refuse_bad_input():
+    x = torch.zeros(1, 4, 3)
+    with pytest.raises(ConfigError, match="batch"):
+        knn(x, torch.zeros(2, 4, 3), 2)
+    with pytest.raises(ConfigError, match="k must be"):
+        knn(x, x, 0)
+    with pytest.raises(ConfigError, match="radius"):
+        ball_query(x, x, 0.0, 2)
+    with pytest.raises(ConfigError, match="mode"):
+        octant_search(x, x, 1.0, "middle")
+    with pytest.raises(ConfigError, match="self_index"):
+        octant_search(torch.zeros(1, 5, 3), x, 1.0)
+
+
+def test_index_points_and_gather_features_pick_the_indexed_rows():
+    values = torch.randn(2, 10, 4)
+    idx = torch.randint(0, 10, (2, 3, 5))
+    got = index_points(values, idx)
+    assert got.shape == (2, 3, 5, 4)
+    feats = values.transpose(1, 2)
+    gathered = gather_features(feats, idx)
+    for b in range(2):
+        for m in range(3):
+            for j in range(5):
+                assert torch.equal(got[b, m, j], values[b, idx[b, m, j]])
+                assert torch.equal(gathered[b, :, m, j], feats[b, :, idx[b, m, j]])
+    assert index_points(values, idx[:, 0, 0:1]).shape == (2, 1, 4)
