@@ -8,6 +8,7 @@ import torch
 
 from lpr_core.errors import ConfigError
 from lpr_core.nn import neighbors
+from lpr_core.nn.dct import dct_ii, dct_matrix
 from lpr_core.nn.neighbors import ball_query, gather_features, index_points, knn, knn_search, octant_search
 from lpr_core.nn.sampling import (
     farthest_from_centroid,
@@ -283,3 +284,28 @@ def test_index_points_and_gather_features_pick_the_indexed_rows():
                 assert torch.equal(got[b, m, j], values[b, idx[b, m, j]])
                 assert torch.equal(gathered[b, :, m, j], feats[b, :, idx[b, m, j]])
     assert index_points(values, idx[:, 0, 0:1]).shape == (2, 1, 4)
+
+
+# ---------------------------------------------------------------------------------------------------- DCT
+
+
+@pytest.mark.parametrize(("shape", "dim"), [((7,), -1), ((3, 16, 5), 1), ((2, 4, 6, 32), -1), ((5, 2, 3), 0)])
+def test_dct_ii_equals_scipy_orthonormal_dct(shape, dim):
+    import scipy.fft
+
+    x = np.random.default_rng(1).normal(size=shape)
+    got = dct_ii(torch.from_numpy(x), dim=dim).numpy()
+    np.testing.assert_allclose(got, scipy.fft.dct(x, type=2, norm="ortho", axis=dim), atol=1e-12)
+    got32 = dct_ii(torch.from_numpy(x.astype(np.float32)), dim=dim)
+    assert got32.dtype == torch.float32
+    np.testing.assert_allclose(got32.numpy(), scipy.fft.dct(x, type=2, norm="ortho", axis=dim), atol=1e-5)
+
+
+def test_dct_matrix_is_orthonormal_cached_and_differentiable_through():
+    d = dct_matrix(16, dtype=torch.float64)
+    torch.testing.assert_close(d @ d.T, torch.eye(16, dtype=torch.float64))
+    assert dct_matrix(16, dtype=torch.float64) is d
+    assert dct_matrix(1).tolist() == [[1.0]]
+    x = torch.randn(3, 16, requires_grad=True)
+    dct_ii(x).square().sum().backward()  # orthonormal: the gradient of |Dx|^2 is 2x
+    torch.testing.assert_close(x.grad, 2 * x.detach(), atol=1e-5, rtol=1e-5)
