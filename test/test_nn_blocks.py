@@ -10,6 +10,7 @@ from lpr_core.errors import ConfigError
 from lpr_core.nn import neighbors
 from lpr_core.nn.dct import dct_ii, dct_matrix
 from lpr_core.nn.neighbors import ball_query, gather_features, index_points, knn, knn_search, octant_search
+from lpr_core.nn.pooling import ContextGating, GeM, NetVLAD
 from lpr_core.nn.sampling import (
     farthest_from_centroid,
     farthest_point_sample,
@@ -309,3 +310,126 @@ def test_dct_matrix_is_orthonormal_cached_and_differentiable_through():
     x = torch.randn(3, 16, requires_grad=True)
     dct_ii(x).square().sum().backward()  # orthonormal: the gradient of |Dx|^2 is 2x
     torch.testing.assert_close(x.grad, 2 * x.detach(), atol=1e-5, rtol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------------- pooling
+
+
+def randomise_batch_norms(module: torch.nn.Module, seed: int = 0) -> None:
+    """Non-trivial BN affine parameters and running statistics, so a reference that ignores BN cannot pass."""
+    g = torch.Generator().manual_seed(seed)
+    for bn in module.modules():
+        if isinstance(bn, torch.nn.BatchNorm1d):
+            with torch.no_grad():
+                n = bn.num_features
+                bn.weight.copy_(0.5 + torch.rand(n, generator=g, dtype=bn.weight.dtype))
+                bn.bias.copy_(torch.randn(n, generator=g, dtype=bn.bias.dtype) * 0.3)
+                bn.running_mean.copy_(torch.randn(n, generator=g, dtype=bn.running_mean.dtype) * 0.2)
+                bn.running_var.copy_(0.5 + torch.rand(n, generator=g, dtype=bn.running_var.dtype))
+
+
+def bn_reference(x: np.ndarray, bn: torch.nn.BatchNorm1d, training: bool) -> np.ndarray:
+    """BatchNorm over the rows of x (R, F): batch statistics (biased variance) in training, running ones in eval."""
+    if training:
+        mean, var = x.mean(axis=0), x.var(axis=0)
+    else:
+        mean, var = bn.running_mean.numpy(), bn.running_var.numpy()
+    return (x - mean) / np.sqrt(var + bn.eps) * bn.weight.detach().numpy() + bn.bias.detach().numpy()
+
+
+def gating_reference(x: np.ndarray, gate: ContextGating, training: bool) -> np.ndarray:
+    z = bn_reference(x @ gate.gating_weights.detach().numpy(), gate.bn1, training)
+    return x / (1 + np.exp(-z))
+
+
+def netvlad_reference(net: NetVLAD, x: np.ndarray, training: bool) -> tuple[np.ndarray, np.ndarray]:
+    """NetVLADLoupe written out: sum_n a_nk (x_n - c_k) per cluster, intra-norm, flatten C-major, L2, FC, BN, gating."""
+    B, C, N = x.shape
+    K = net.clusters
+    W = net.cluster_weights.detach().numpy()
+    centres = net.cluster_weights2.detach().numpy()[0]  # (C, K)
+    logits = bn_reference(np.einsum("bcn,ck->bnk", x, W).reshape(B * N, K), net.bn1, training).reshape(B, N, K)
+    soft = np.exp(logits - logits.max(-1, keepdims=True))
+    soft /= soft.sum(-1, keepdims=True)
+    vlad = np.zeros((B, C, K))
+    for b in range(B):
+        for k in range(K):
+            for n in range(N):
+                vlad[b, :, k] += soft[b, n, k] * (x[b, :, n] - centres[:, k])
+            vlad[b, :, k] /= max(np.linalg.norm(vlad[b, :, k]), 1e-12)
+    flat = vlad.reshape(B, C * K)
+    flat /= np.linalg.norm(flat, axis=1, keepdims=True)
+    if net.fc_rank is None:
+        fc = net.hidden1_weights.detach().numpy()
+    else:
+        fc = net.hidden1_weights_a.detach().numpy() @ net.hidden1_weights_b.detach().numpy()
+    out = bn_reference(flat @ fc, net.bn2, training)
+    if net.context_gating is not None:
+        out = gating_reference(out, net.context_gating, training)
+    return flat, out
+
+
+def test_gem_equals_the_generalised_mean():
+    x = torch.rand(2, 3, 10, dtype=torch.float64) * 2 - 0.5  # some negatives: clamped to eps
+    gem = GeM(p=2.5).double()
+    got = gem(x)
+    xn = np.maximum(x.numpy(), 1e-6)
+    want = np.array([[np.mean(xn[b, c] ** 2.5) ** (1 / 2.5) for c in range(3)] for b in range(2)])
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-12)
+    got.sum().backward()
+    assert gem.p.grad is not None and torch.isfinite(gem.p.grad).all()
+    fixed = GeM(p=1.0, learn_p=False)
+    assert not list(fixed.parameters())
+    torch.testing.assert_close(fixed(torch.ones(1, 2, 1)), torch.ones(1, 2))  # N = 1
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_context_gating_equals_x_times_sigmoid_of_bn_of_xw(training):
+    gate = ContextGating(6).double()
+    randomise_batch_norms(gate)
+    gate.train(training)
+    x = torch.randn(5, 6, dtype=torch.float64)
+    want = gating_reference(x.numpy(), gate, training)
+    np.testing.assert_allclose(gate(x).detach().numpy(), want, rtol=1e-10, atol=1e-12)
+    plain = ContextGating(6, batch_norm=False).double()
+    z = x.numpy() @ plain.gating_weights.detach().numpy() + plain.gating_biases.detach().numpy()
+    np.testing.assert_allclose(plain(x).detach().numpy(), x.numpy() / (1 + np.exp(-z)), rtol=1e-10)
+
+
+@pytest.mark.parametrize("training", [False, True])
+@pytest.mark.parametrize("fc_rank", [None, 3])
+def test_netvlad_equals_netvladloupe_written_out(training, fc_rank):
+    torch.manual_seed(0)
+    net = NetVLAD(feature_dim=5, clusters=4, output_dim=6, gating=True, fc_rank=fc_rank).double()
+    randomise_batch_norms(net)
+    net.train(training)
+    x = torch.randn(3, 5, 11, dtype=torch.float64)
+    want_vlad, want = netvlad_reference(net, x.numpy(), training)
+    np.testing.assert_allclose(net.vlad_vector(x).detach().numpy(), want_vlad, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(net(x).detach().numpy(), want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(net(x[..., None]).detach().numpy(), want, rtol=1e-9, atol=1e-12)  # (B, C, N, 1)
+
+
+def test_netvlad_vector_is_unit_length_with_equal_cluster_blocks_and_finite_on_degenerate_input():
+    net = NetVLAD(feature_dim=8, clusters=4, output_dim=16, gating=False).eval()
+    inputs = (torch.randn(2, 8, 50), torch.zeros(2, 8, 50), torch.ones(2, 8, 1), torch.randn(1, 8, 3) * 1e6)
+    assert (net.vlad_vector(inputs[0]).reshape(2, 8, 4).norm(dim=1) > 0.4).all()
+    for x in inputs:
+        vlad = net.vlad_vector(x)
+        torch.testing.assert_close(vlad.norm(dim=1), torch.ones(len(x)))
+        blocks = vlad.reshape(len(x), 8, 4).norm(dim=1)  # each cluster intra-normalised: 1/sqrt(K) after L2 ...
+        used = blocks > 1e-6  # ... except clusters that got no assignment at all (a saturated softmax): 0
+        torch.testing.assert_close(blocks, used / used.sum(1, keepdim=True).sqrt())
+        assert torch.isfinite(net(x)).all() and net(x).shape == (len(x), 16)
+
+
+def test_netvlad_low_rank_fc_is_smaller_and_trains():
+    full = NetVLAD(64, 16, 32)
+    low = NetVLAD(64, 16, 32, fc_rank=8)
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert count(full) - count(low) == 64 * 16 * 32 - (64 * 16 * 8 + 8 * 32)
+    out = low(torch.randn(4, 64, 20))
+    out.square().sum().backward()
+    assert low.hidden1_weights_a.grad.abs().sum() > 0 and low.hidden1_weights_b.grad.abs().sum() > 0
+    with pytest.raises(ConfigError, match="64"):
+        low(torch.randn(2, 32, 20))
