@@ -9,8 +9,10 @@ import torch
 from lpr_core.errors import ConfigError
 from lpr_core.nn import neighbors
 from lpr_core.nn.dct import dct_ii, dct_matrix
+from lpr_core.nn.mlp import SharedMLP
 from lpr_core.nn.neighbors import ball_query, gather_features, index_points, knn, knn_search, octant_search
 from lpr_core.nn.pooling import ContextGating, GeM, NetVLAD
+from lpr_core.nn.propagation import FeaturePropagation, three_nn_interpolate
 from lpr_core.nn.sampling import (
     farthest_from_centroid,
     farthest_point_sample,
@@ -433,3 +435,84 @@ def test_netvlad_low_rank_fc_is_smaller_and_trains():
     assert low.hidden1_weights_a.grad.abs().sum() > 0 and low.hidden1_weights_b.grad.abs().sum() > 0
     with pytest.raises(ConfigError, match="64"):
         low(torch.randn(2, 32, 20))
+
+
+# ---------------------------------------------------------------------------------------------------- MLP, propagation
+
+
+def test_shared_mlp_is_conv_bn_act_per_point():
+    mlp = SharedMLP([4, 8, 3]).double().eval()
+    randomise_batch_norms(mlp)
+    assert [type(m).__name__ for m in mlp] == ["Conv1d", "BatchNorm1d", "ReLU", "Conv1d", "BatchNorm1d", "ReLU"]
+    x = torch.randn(2, 4, 9, dtype=torch.float64)
+    h = x.numpy()
+    for conv, bn in ((mlp[0], mlp[1]), (mlp[3], mlp[4])):
+        assert conv.bias is None  # BN follows
+        z = np.einsum("oc,bcn->bno", conv.weight.detach().numpy()[:, :, 0], h)
+        h = np.maximum(bn_reference(z.reshape(-1, z.shape[-1]), bn, False).reshape(z.shape), 0).transpose(0, 2, 1)
+    np.testing.assert_allclose(mlp(x).detach().numpy(), h, rtol=1e-10, atol=1e-12)
+
+
+def test_shared_mlp_2d_and_a_plain_last_layer():
+    mlp = SharedMLP([3, 5, 2], dim=2, act="leaky_relu", last_act=False)
+    assert [type(m).__name__ for m in mlp] == ["Conv2d", "BatchNorm2d", "LeakyReLU", "Conv2d"]
+    assert mlp[3].bias is not None
+    out = mlp(torch.randn(2, 3, 7, 4))
+    assert out.shape == (2, 2, 7, 4) and (out < 0).any()  # no activation after the last layer
+    with pytest.raises(ConfigError, match="activation"):
+        SharedMLP([3, 4], act="swish")
+    with pytest.raises(ConfigError, match="at least"):
+        SharedMLP([3])
+
+
+def interpolate_loop(target: np.ndarray, source: np.ndarray, feats: np.ndarray, k: int, squared: bool) -> np.ndarray:
+    d2, idx = knn_loop(target, source, k)
+    out = np.zeros((feats.shape[0], len(target)))
+    for m in range(len(target)):
+        w = 1 / ((d2[m] if squared else np.sqrt(d2[m])) + 1e-8)
+        w /= w.sum()
+        for j in range(len(idx[m])):
+            out[:, m] += w[j] * feats[:, idx[m, j]]
+    return out
+
+
+@pytest.mark.parametrize("squared", [False, True])
+def test_three_nn_interpolate_equals_inverse_distance_weighting(squared):
+    target, source = cloud(40, seed=1), cloud(25, seed=2)
+    feats = np.random.default_rng(3).normal(size=(2, 6, 25))
+    got = three_nn_interpolate(torch.from_numpy(np.stack([target, target])), torch.from_numpy(np.stack([source, source])),
+                               torch.from_numpy(feats), squared_distance=squared)
+    assert got.shape == (2, 6, 40)
+    for b in range(2):
+        np.testing.assert_allclose(got[b].numpy(), interpolate_loop(target, source, feats[b], 3, squared), rtol=1e-10)
+
+
+def test_three_nn_interpolate_on_sources_few_sources_and_gradient():
+    source = torch.from_numpy(cloud(10))[None]
+    feats = torch.randn(1, 4, 10, dtype=torch.float64, requires_grad=True)
+    on_sources = three_nn_interpolate(source, source, feats)
+    torch.testing.assert_close(on_sources, feats.detach(), atol=1e-6, rtol=1e-6)
+    on_sources.sum().backward()
+    assert feats.grad is not None and feats.grad.abs().sum() > 0
+    target = torch.from_numpy(cloud(7, seed=5))[None]
+    two = three_nn_interpolate(target, source[:, :2], feats[:, :, :2].detach())
+    want = interpolate_loop(target[0].numpy(), source[0, :2].numpy(), feats[0, :, :2].detach().numpy(), 2, False)
+    np.testing.assert_allclose(two[0].numpy(), want, rtol=1e-10)
+    one = three_nn_interpolate(target, source[:, :1], feats[:, :, :1].detach())
+    torch.testing.assert_close(one, feats[:, :, :1].detach().expand(1, 4, 7))
+
+
+def test_feature_propagation_interpolates_concats_the_skip_and_applies_the_mlp():
+    torch.manual_seed(0)
+    fp = FeaturePropagation(in_channels=6, skip_channels=3, mlp=[8, 5]).double().eval()
+    target, source = torch.from_numpy(cloud(30, seed=1))[None], torch.from_numpy(cloud(12, seed=2))[None]
+    src_f, skip = torch.randn(1, 6, 12, dtype=torch.float64), torch.randn(1, 3, 30, dtype=torch.float64)
+    got = fp(target, source, skip, src_f)
+    torch.testing.assert_close(got, fp.mlp(torch.cat([three_nn_interpolate(target, source, src_f), skip], dim=1)))
+    assert got.shape == (1, 5, 30)
+    no_skip = FeaturePropagation(6, 0, [4]).eval()
+    assert no_skip(target.float(), source[:, :1].float(), None, src_f[:, :, :1].float()).shape == (1, 4, 30)
+    with pytest.raises(ConfigError, match="target_feats"):
+        fp(target, source, None, src_f)
+    with pytest.raises(ConfigError, match="source channels"):
+        fp(target, source, skip, src_f[:, :2])
