@@ -74,6 +74,8 @@ def octant_loop(q: np.ndarray, r: np.ndarray, radius: float, mode: str, own: np.
 def search_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Run a neighbour test once through torch brute force and once through cKDTree."""
     monkeypatch.setattr(neighbors, "BRUTE_FORCE_PAIRS", 1 << 40 if request.param == "brute" else 0)
+    monkeypatch.setattr(neighbors, "OCTANT_QUERY_CHUNK", 16)  # several chunks of queries on the cKDTree path
+    monkeypatch.setattr(neighbors, "CHUNK_ELEMENTS", 1000)  # several chunks of queries on the brute-force path
     return request.param
 
 

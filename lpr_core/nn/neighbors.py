@@ -18,6 +18,7 @@ from lpr_core.nn.sampling import check_positive_int
 BRUTE_FORCE_PAIRS = 1 << 16  # CPU searches with more query x reference pairs than this go to a cKDTree
 CHUNK_ELEMENTS = 1 << 22  # brute force works on query chunks of at most this many (query, reference) pairs
 OCTANT_MODES = ("nearest", "farthest")
+OCTANT_QUERY_CHUNK = 512  # cKDTree octant search: queries per sparse pair list
 
 
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, self_index: torch.Tensor | None = None) -> torch.Tensor:
@@ -162,24 +163,33 @@ def _brute_octants(q: torch.Tensor, r: torch.Tensor, radius: float, mode: str, o
 
 
 def _kdtree_octants(q: torch.Tensor, r: torch.Tensor, radius: float, mode: str, own: torch.Tensor) -> torch.Tensor:
-    """Octant search from cKDTree's sparse list of pairs within radius, then one sort (CPU)."""
-    B = q.shape[0]
+    """Octant search from cKDTree's sparse lists of pairs within radius, OCTANT_QUERY_CHUNK queries at a time (the
+    arrays stay small: fresh memory is slow to fault in), reduced per (query, octant) with ufunc.at (CPU)."""
+    B, M = q.shape[:2]
+    N = r.shape[1]
     qn, rn, ownn = q.numpy(), r.numpy(), own.numpy()
-    out = np.repeat(ownn[:, :, None], 8, axis=2)
+    out = np.empty((B, M, 8), dtype=np.int64)
     r2 = np.float32(radius) ** 2 if q.dtype == torch.float32 else radius * radius
     for b in range(B):
-        pairs = cKDTree(qn[b]).sparse_distance_matrix(cKDTree(rn[b]), radius * (1 + 1e-6) + 1e-12, output_type="ndarray")
-        i, j = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
-        diff = rn[b][j] - qn[b][i]
-        d2 = np.square(diff).sum(axis=1)
-        keep = (d2 <= r2) & (j != ownn[b][i])
-        i, j, diff, d2 = i[keep], j[keep], diff[keep], d2[keep]
-        key = i * 8 + (diff[:, 0] > 0) * 4 + (diff[:, 1] > 0) * 2 + (diff[:, 2] > 0)
-        order = np.lexsort((j, d2 if mode == "nearest" else -d2, key))
-        key, j = key[order], j[order]
-        first = np.ones(len(key), dtype=bool)
-        first[1:] = key[1:] != key[:-1]
-        out[b].reshape(-1)[key[first]] = j[first]
+        ref_tree = cKDTree(rn[b])
+        for lo in range(0, M, OCTANT_QUERY_CHUNK):
+            hi = min(lo + OCTANT_QUERY_CHUNK, M)
+            qc, oc = qn[b, lo:hi], ownn[b, lo:hi]
+            pairs = cKDTree(qc).sparse_distance_matrix(ref_tree, radius * (1 + 1e-6) + 1e-12, output_type="ndarray")
+            i, j = pairs["i"], pairs["j"]
+            diff = rn[b][j] - qc[i]
+            d2 = np.einsum("pc,pc->p", diff, diff)
+            keep = (d2 <= r2) & (j != oc[i])
+            i, j, diff, d2 = i[keep], j[keep], diff[keep], d2[keep]
+            key = i * 8 + (diff[:, 0] > 0) * 4 + (diff[:, 1] > 0) * 2 + (diff[:, 2] > 0)
+            score = d2 if mode == "nearest" else -d2  # smaller is better
+            best = np.full((hi - lo) * 8, np.inf, dtype=score.dtype)
+            np.minimum.at(best, key, score)
+            winner = score == best[key]
+            chosen = np.full((hi - lo) * 8, N, dtype=np.int64)
+            np.minimum.at(chosen, key[winner], j[winner])  # equal distances: the lower index, as the loop's strict test
+            chosen = chosen.reshape(-1, 8)
+            out[b, lo:hi] = np.where(chosen < N, chosen, oc[:, None])
     return torch.from_numpy(out)
 
 
