@@ -216,6 +216,19 @@ def test_knn_with_fewer_points_than_k_repeats_what_it_found(search_path):
     assert (one == 0).all() and one.shape == (1, 400, 3)
 
 
+def test_neighbour_searches_on_a_cloud_of_equal_points(search_path):
+    x = torch.full((1, 30, 3), 2.5)
+    idx = knn(x, x, 4)
+    assert idx.shape == (1, 30, 4)
+    assert all(row.tolist() == sorted(set(row.tolist())) for row in idx[0])  # all tied: 4 distinct, lower index first
+    assert (ball_query(x, x, 0.1, 4) == idx).all()
+    octants = octant_search(x, x, 0.1)[0]
+    assert octants[:, 0].tolist() == [1] + [0] * 29  # dx = dy = dz = 0: octant 0, the lowest other index
+    assert (octants[:, 1:] == torch.arange(30)[:, None]).all()  # the rest are empty: the point itself
+    half = knn(x.half(), x.half(), 4)
+    assert (half == idx).all()
+
+
 def test_knn_float32_kdtree_matches_brute_force(monkeypatch):
     q = torch.from_numpy(cloud(1000, seed=4, dtype=np.float32))[None]
     monkeypatch.setattr(neighbors, "BRUTE_FORCE_PAIRS", 0)

@@ -1,9 +1,11 @@
 """Neighbour search and gathering: exact kNN, ball query, 8-octant search, index_points / gather_features.
 
-Indices are (B, M, K) int64 into the N reference points, nearest first; equal distances keep the lower index
-first. Small searches (and every CUDA search) are brute force in torch, chunked so the (M, N) distance block stays
-small; larger CPU searches use scipy's cKDTree, which is exact and ~5-10x faster than brute force from 1024 points
-on (indices carry no gradient either way). Fewer than k reference points: the found ones repeat cyclically.
+Indices are (B, M, K) int64 into the N reference points, nearest first; equal distances among the K come lower
+index first (which of several points tied at the K-th distance make the cut is not specified; pass self_index
+where a point must come first among its duplicates). Small searches, and every CUDA search, are brute force in
+torch, chunked so the (M, N) distance block stays small; larger CPU searches use scipy's cKDTree, which is exact
+and ~10x faster than torch brute force from 1024 points on (indices carry no gradient either way). Fewer than k
+reference points: the found ones repeat cyclically.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ def knn_search(query: torch.Tensor, ref: torch.Tensor, k: int, *,
     found = min(k, N)
     q, r = query.detach(), ref.detach()
     if q.device.type == "cpu" and M * N > BRUTE_FORCE_PAIRS:
-        d2, idx = _kdtree_knn(q, r, found)
+        d2, idx = _kdtree_knn(_numpy_float(q), _numpy_float(r), found)
     else:
         d2, idx = _brute_knn(q, r, found)
     d2, idx = _ties_by_index(d2, idx)
@@ -46,7 +48,7 @@ def knn_search(query: torch.Tensor, ref: torch.Tensor, k: int, *,
     if found < k:
         cycle = torch.arange(k, device=idx.device) % found
         d2, idx = d2[..., cycle], idx[..., cycle]
-    return d2, idx
+    return d2.to(query.dtype), idx
 
 
 def ball_query(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int, *,
@@ -76,7 +78,7 @@ def octant_search(query: torch.Tensor, ref: torch.Tensor, radius: float, mode: s
     own = _check_self_index(self_index, B, M, N, query.device)
     q, r = query.detach(), ref.detach()
     if q.device.type == "cpu" and M * N > BRUTE_FORCE_PAIRS:
-        return _kdtree_octants(q, r, radius, mode, own)
+        return _kdtree_octants(_numpy_float(q), _numpy_float(r), radius, mode, own)
     return _brute_octants(q, r, radius, mode, own)
 
 
@@ -191,6 +193,11 @@ def _kdtree_octants(q: torch.Tensor, r: torch.Tensor, radius: float, mode: str, 
             chosen = chosen.reshape(-1, 8)
             out[b, lo:hi] = np.where(chosen < N, chosen, oc[:, None])
     return torch.from_numpy(out)
+
+
+def _numpy_float(x: torch.Tensor) -> torch.Tensor:
+    """x itself when numpy and cKDTree take its dtype (float32/64), else a float32 copy (half, bfloat16)."""
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
 
 
 def _chunks(m: int, n: int) -> list[tuple[int, int]]:
