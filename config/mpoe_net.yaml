@@ -1,0 +1,48 @@
+# MPOE-Net (multi-scale point octree encoding, lpr_core/models/mpoe_net.py): parameters of loop_closure_node and
+# `lpr replay`. Use: loop_closure_node --ros-args --params-file config/mpoe_net.yaml  (or -p name:=value)
+# CPU default: the paper's network with half the points per stage (FPS 1024/512/256/128, the paper's radii) so that
+# a scan takes <= 100 ms on a 2-core CPU, and small multi-NetVLAD heads (16 clusters x 64-d per scale, 32-d each)
+# for a <= 10 MB checkpoint (2.53M parameters, 9.7 MiB). The paper's stages and full heads (18.9M parameters,
+# 72 MiB): config/mpoe_net_paper.yaml.
+/**:
+  ros__parameters:
+    model: mpoe_net
+    checkpoint: ""                  # "": the shipped checkpoint; none: untrained weights; else a .pt file
+    device: cpu                     # cpu, cuda, cuda:0, ...
+    num_threads: 2                  # torch threads: never starve the SLAM it serves
+    distance_threshold: 0.0         # L2 between L2-normalised descriptors, in [0, 2]; 0: the checkpoint's calibrated one
+    exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
+    top_k: 1                        # loop candidates published per query scan
+    keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
+    keyframe_distance_m: 0.0        # with odometry: keyframe after this much travel (0: every_n rule)
+    keyframe_rotation_deg: 0.0      # ... or this much rotation (0: off)
+    min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
+    database_path: ""               # load at start, save atomically on shutdown and every autosave period
+    autosave_period_s: 60.0
+    database_index: scan            # exact matrix-vector search (29x faster than the KD-tree for 256-d keys)
+    queue_size: 5                   # node only: scans waiting for the worker; beyond it the oldest are dropped
+    diagnostics_period_s: 1.0       # node only: /diagnostics rate
+    preprocessing:                  # shared by fgf_net, gcp_net and mpoe_net (one training cache)
+      min_range_m: 1.0
+      max_range_m: 50.0             # crop, and the scale into [-1, 1]
+      ground_removal: ransac
+      ground_distance_m: 0.25
+      voxel_size_m: 0.25
+      sampling: random
+      num_points: 4096              # = mpoe_net.input_points
+      normalize: true
+      seed: 0
+    mpoe_net:
+      input_points: 4096                      # [P]
+      stage_points: [1024, 512, 256, 128]     # [C] half the paper's 2048/1024/512/256 (CPU time); FPS prefixes
+      radii: [0.1, 0.1, 0.25, 0.5]            # [P] octant search radius per stage (normalised units)
+      widths: [64, 128, 256, 512]             # [C] C_i, each stage's output width
+      branch_widths: [64, 64, 128, 256]       # [R SOE-Net pointSIFT out_channel] width of the (1,2) convs
+      share_branches: false                   # [C] separate conv stacks for the nearest and the farthest branch
+      attention_groups: 8                     # [P] G of the grouped offset attention
+      attention: [true, true, true, true]     # [P] grouped offset attention after each stage
+      fp_widths: [64, 64, 64, 64]             # [C] width of F'_1..F'_4 (F'_4 = MLP(F_4)); NetVLAD input width
+      clusters: [16, 16, 16, 16]              # [C] NetVLAD clusters per scale (64 [R SOE-Net] in the paper file)
+      vlad_dims: [32, 32, 32, 32]             # [C] each scale's NetVLAD output (full FC 16*64 -> 32)
+      fc_rank: 0                              # [C] 0: full NetVLAD FCs; r > 0: low-rank FCs through r
+      descriptor_dim: 256                     # [P]
