@@ -1,0 +1,48 @@
+# GCP-Net, paper size (lpr_core/models/gcp_net.py): parameters of loop_closure_node and `lpr replay`.
+# Use: loop_closure_node --ros-args --params-file config/gcp_net_paper.yaml  (or -p name:=value for one parameter)
+# The paper-size head: NetVLAD 64 clusters [P] over 1024-d features [R SBDD-Net] into a 256-d FC.
+# 17.6M parameters, a 70 MB (67 MiB) checkpoint (over the 10 MB shipping limit): use with --params-file for experiments.
+/**:
+  ros__parameters:
+    model: gcp_net
+    checkpoint: ""                  # "": the shipped checkpoint; none: untrained weights; else a .pt file
+    device: cpu                     # cpu, cuda, cuda:0, ...
+    num_threads: 2                  # torch threads: never starve the SLAM it serves
+    distance_threshold: 0.0         # L2 between L2-normalised descriptors, in [0, 2]; 0: the checkpoint's calibrated one
+    exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
+    top_k: 1                        # loop candidates published per query scan
+    keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
+    keyframe_distance_m: 0.0        # with odometry: keyframe after this much travel (0: every_n rule)
+    keyframe_rotation_deg: 0.0      # ... or this much rotation (0: off)
+    min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
+    database_path: ""               # load at start, save atomically on shutdown and every autosave period
+    autosave_period_s: 60.0
+    database_index: scan            # exact matrix-vector search (29x faster than the KD-tree for 256-d keys)
+    queue_size: 5                   # node only: scans waiting for the worker; beyond it the oldest are dropped
+    diagnostics_period_s: 1.0       # node only: /diagnostics rate
+    preprocessing:                  # shared by fgf_net, gcp_net and mpoe_net (one training cache)
+      min_range_m: 1.0
+      max_range_m: 50.0             # crop, and the scale into [-1, 1]
+      ground_removal: ransac
+      ground_distance_m: 0.25
+      voxel_size_m: 0.25
+      sampling: random
+      num_points: 4096              # = gcp_net.input_points
+      normalize: true
+      seed: 0
+    gcp_net:
+      input_points: 4096            # [P]
+      neighbors: 20                 # [P] kNN graph of each graph convolution (self excluded)
+      supports: 1                   # [P] support number of each 3D-GCN kernel
+      surface_channels: 32          # [R SBDD-Net] 4096 points
+      conv1_channels: 64            # [R] 4096 points
+      conv2_channels: 128           # [R] 1024 points
+      conv3_channels: 256           # [R] 1024 points
+      conv4_channels: 1024          # [R] 256 points
+      pool_rate: 4                  # [R 3dgcn] graph max-pool keeps 1/4 of the points
+      pool_neighbors: 4             # [R 3dgcn] max over the 4 nearest other points
+      pool_order: hash              # [C] eval-mode pooling keeps prefixes of a coordinate-hash order (random-like) or fps
+      clusters: 64                  # [P] NetVLAD clusters
+      fc_rank: 0                    # [C] 0: full NetVLAD FC; r > 0: low-rank FC through r
+      gating: true                  # [P/R] context gating after the NetVLAD FC
+      descriptor_dim: 256           # [C] 1024 in the reference code
