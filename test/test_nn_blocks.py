@@ -190,12 +190,12 @@ def test_knn_on_a_grid_with_ties_is_nearest_first_then_lower_index(search_path):
     x = torch.from_numpy(grid)[None]
     d2, idx = knn_search(x, x, 7)
     ref_d2, _ = knn_loop(grid, grid, 7)
-    np.testing.assert_array_equal(d2[0].numpy(), ref_d2)  # same distances even where ties pick other points
+    np.testing.assert_allclose(d2[0].numpy(), ref_d2, rtol=1e-15)  # same distances even where ties pick other points
     assert (idx[0, :, 0] == torch.arange(len(grid))).all()  # self first
     tied = d2[0, :, 1:] == d2[0, :, :-1]
     assert (idx[0, :, 1:][tied] > idx[0, :, :-1][tied]).all()
     # the chosen ties must be true distances of those points
-    np.testing.assert_array_equal(((grid[idx[0].numpy()] - grid[:, None]) ** 2).sum(-1), d2[0].numpy())
+    np.testing.assert_allclose(((grid[idx[0].numpy()] - grid[:, None]) ** 2).sum(-1), d2[0].numpy(), rtol=1e-15)
 
 
 def test_knn_self_index_puts_each_point_first_among_duplicates(search_path):

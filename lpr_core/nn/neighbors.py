@@ -108,26 +108,31 @@ def _brute_knn(q: torch.Tensor, r: torch.Tensor, k: int) -> tuple[torch.Tensor, 
 
 
 def _kdtree_knn(q: torch.Tensor, r: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Exact kNN with one scipy cKDTree per batch element (CPU); squared distances recomputed from the coordinates
-    as brute force computes them, so that ties stay exact ties (cKDTree's sqrt-then-square does not)."""
+    """Exact kNN with one scipy cKDTree per batch element (CPU). Its distances are sqrt(d^2): equal d^2 stay equal."""
     workers = max(1, torch.get_num_threads())
     qn, rn = q.numpy(), r.numpy()
-    B, M, _ = q.shape
-    d2 = np.empty((B, M, k), dtype=qn.dtype)
-    idx = np.empty((B, M, k), dtype=np.int64)
-    for b in range(B):
-        _, i = cKDTree(rn[b]).query(qn[b], k=k, workers=workers)
-        idx[b] = i.reshape(M, k)
-        d2[b] = np.square(rn[b][idx[b]] - qn[b][:, None, :]).sum(axis=-1)
-    return torch.from_numpy(d2), torch.from_numpy(idx)
+    M = q.shape[1]
+    d2s, idxs = [], []
+    for b in range(q.shape[0]):
+        d, i = cKDTree(rn[b]).query(qn[b], k=k, workers=workers)
+        d2s.append(np.square(d, out=d).astype(qn.dtype, copy=False).reshape(1, M, k))
+        idxs.append(i.astype(np.int64, copy=False).reshape(1, M, k))
+    if len(idxs) == 1:  # batch 1 (the node): no copies (fresh memory is slow to fault in)
+        return torch.from_numpy(d2s[0]), torch.from_numpy(idxs[0])
+    return torch.from_numpy(np.concatenate(d2s)), torch.from_numpy(np.concatenate(idxs))
 
 
 def _ties_by_index(d2: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reorder each row so that equal distances come lower index first (topk and cKDTree leave ties unordered)."""
-    idx, by_index = idx.sort(dim=-1)
-    d2 = d2.gather(-1, by_index)
-    d2, by_distance = d2.sort(dim=-1, stable=True)
-    return d2, idx.gather(-1, by_distance)
+    """Reorder the rows that hold equal distances so that those come lower index first (topk and cKDTree leave
+    ties unordered); rows without ties, nearly all of them in real scans, are left alone (a sort costs).
+    Rewrites the arguments in place: both are fresh results of the search."""
+    tied = (d2[..., 1:] == d2[..., :-1]).any(-1)
+    if not bool(tied.any()):
+        return d2, idx
+    sub_idx, by_index = idx[tied].sort(dim=-1)
+    sub_d2, by_distance = d2[tied].gather(-1, by_index).sort(dim=-1, stable=True)
+    d2[tied], idx[tied] = sub_d2, sub_idx.gather(-1, by_distance)
+    return d2, idx
 
 
 def _self_first(q: torch.Tensor, r: torch.Tensor, d2: torch.Tensor, idx: torch.Tensor,

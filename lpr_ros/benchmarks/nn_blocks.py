@@ -43,11 +43,12 @@ def run(options: BenchOptions) -> list[BenchRow]:
             start = farthest_from_centroid(pts)
             add(f"  open3d FPS alone (input order) {n}->{m}", lambda pts=pts, m=m, s=start: _open3d_fps(pts, m, s),
                 points=n, samples=m)
-            if n <= 4096 or not options.quick:
+            if n <= 4096:  # the loops are baselines: one size is enough
                 add(f"  numpy FPS loop {n}->{m}", lambda pts=pts, m=m, s=start: farthest_point_sampling(pts, m, s),
                     points=n, samples=m)
-            tensor = torch.from_numpy(pts.astype(np.float32))[None]
-            add(f"  torch farthest_point_sample {n}->{m}", lambda t=tensor, m=m: farthest_point_sample(t, m), points=n, samples=m)
+                tensor = torch.from_numpy(pts.astype(np.float32))[None]
+                add(f"  torch farthest_point_sample {n}->{m}", lambda t=tensor, m=m: farthest_point_sample(t, m),
+                    points=n, samples=m)
         for n, k in ((1024, 32), (4096, 32), (20000, 16)):
             xyz = torch.from_numpy(subset(n).astype(np.float32))[None]
             add(f"knn k={k} on {n}", lambda xyz=xyz, k=k: knn(xyz, xyz, k), points=n, k=k)
