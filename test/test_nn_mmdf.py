@@ -14,7 +14,7 @@ from lpr_core.config import load_detector_config
 from lpr_core.errors import ConfigError, MessageFormatError
 from lpr_core.io.readers import kitti_camera, read_kitti_bin, read_kitti_calib
 from lpr_core.models import load_model
-from lpr_core.models.mmdf import MMDF
+from lpr_core.models.mmdf import MMDF, ConvBlock
 from lpr_core.nn.fusion import (
     PointImageFusion,
     normalize_image,
@@ -111,6 +111,21 @@ def test_fusion_equals_the_weight_map_formula_per_point():
     out = last(fp.float(), fip.float())
     assert out.shape == (2, 10, 7) and last.out_channels == 10
     torch.testing.assert_close(out[:, :6], fp.float())
+
+
+def test_the_image_block_is_conv_bn_relu_in_training_and_with_the_bn_folded_in_eval():
+    torch.manual_seed(3)
+    block = ConvBlock(3, 8).double()
+    reference = torch.nn.Sequential(block.conv, block.bn, torch.nn.ReLU())
+    x = torch.randn(2, 3, 6, 10, dtype=torch.float64)
+    torch.testing.assert_close(block(x), reference(x))  # training: batch statistics (and running stats updated)
+    block.eval()
+    with torch.no_grad():
+        block.bn.weight.uniform_(0.5, 2)
+        block.bn.bias.uniform_(-1, 1)
+    out = block(x)
+    assert out.shape == (2, 8, 6, 10)  # constant resolution
+    torch.testing.assert_close(out, reference(x))
 
 
 def test_images_of_any_size_are_resized_and_the_same_size_is_kept():

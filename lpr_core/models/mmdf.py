@@ -100,6 +100,23 @@ class InputTransform(nn.Module):
         return self.out(self.fc(global_feature)).view(-1, 3, 3) + eye
 
 
+class ConvBlock(nn.Module):
+    """MMDF's image module block: 3x3 conv (stride 1, padding 1: the resolution stays) + BN + ReLU. In eval mode
+    the BN is folded into the conv's weights and bias, which saves a pass over the feature map (same result)."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False)
+        self.bn = nn.BatchNorm2d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training:
+            return torch.relu(self.bn(self.conv(x)))
+        scale = self.bn.weight * torch.rsqrt(self.bn.running_var + self.bn.eps)
+        bias = self.bn.bias - self.bn.running_mean * scale
+        return torch.relu_(nn.functional.conv2d(x, self.conv.weight * scale.view(-1, 1, 1, 1), bias, padding=1))
+
+
 class MMDFNetwork(nn.Module):
     """LiDAR module, image module, four fusions and NetVLAD; forward takes MMDF.to_tensors() output."""
 
@@ -112,8 +129,7 @@ class MMDFNetwork(nn.Module):
         image_in, point_in = 3, 3
         last = len(p.point_widths) - 1
         for i, (cp, ci) in enumerate(zip(p.point_widths, p.image_widths, strict=True)):
-            self.image_blocks.append(nn.Sequential(nn.Conv2d(image_in, ci, 3, padding=1, bias=False), nn.BatchNorm2d(ci),
-                                                   nn.ReLU()))
+            self.image_blocks.append(ConvBlock(image_in, ci))
             self.point_stages.append(SharedMLP([point_in, cp]))
             fusion = PointImageFusion(cp, ci, None if i == last else cp)
             self.fusions.append(fusion)
