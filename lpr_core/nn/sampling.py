@@ -115,19 +115,17 @@ def _fps_order_of_subset(xyz: np.ndarray, chosen: np.ndarray, start: int) -> np.
     expanded = np.empty((count, 4))  # row q . [s, |s|^2] = |s|^2 - 2 q.s = |q - s|^2 - |q|^2
     expanded[:, :3] = -2.0 * sub
     expanded[:, 3] = 1.0
+    picks = np.column_stack([sub, sq])  # [s, |s|^2] per point: one matrix-vector product per pick
     best = np.full(count, np.inf)  # min over picks of |q - s|^2 - |q|^2
     row = np.empty(count)
     total = np.empty(count)
-    pick = np.empty(4)
     order = np.empty(count, dtype=np.int64)
     current = int(np.searchsorted(chosen, start))
     for i in range(count):
         order[i] = current
         if i == count - 1:
             break
-        pick[:3] = sub[current]
-        pick[3] = sq[current]
-        np.dot(expanded, pick, out=row)
+        np.dot(expanded, picks[current], out=row)
         np.minimum(best, row, out=best)
         best[current] = -np.inf
         np.add(best, sq, out=total)
