@@ -28,8 +28,8 @@ database. When the newest COMPACT_FANOUT segments are all of one size tier (1-7,
 hold at most SEGMENT_MAX_ROWS together, the save also merges them into one, so a store keeps O(log n) small segments
 plus one per SEGMENT_MAX_ROWS keyframes. Killed at any moment, a save leaves the previous manifest and every segment
 it lists; an unlisted segment or a `.*.tmp` entry is what an interrupted save left: `load` ignores it, `open_database`
-removes it. Loading checks every file's size and sha256 (CorruptDatabaseError naming the file); keys and metadata are
-read into memory, descriptors and clouds are memory-mapped.
+removes it. Loading checks every file's size and sha256 (files in parallel threads; CorruptDatabaseError naming the
+file); keys and metadata are read into memory, descriptors and clouds are memory-mapped.
 
 Legacy (format version 1): a single uncompressed .npz file (the arrays above but clouds, and a JSON header with
 schema, format version, count and sha256) still loads, into memory. Saving to the path of a v1 file converts it: the
@@ -59,6 +59,7 @@ import threading
 import zipfile
 import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -84,7 +85,9 @@ V1_BACKUP = ".v1-backup"
 ZIP_MAGIC = b"PK\x03\x04"
 CLOUD_DTYPE = np.float16
 _SEGMENT_NAME = re.compile(r"seg-\d{9}-\d{9}-[0-9a-f]{8}")
-_READ_CHUNK = 1 << 24  # bytes hashed or written at a time
+_READ_CHUNK = 1 << 24  # bytes written at a time
+_HASH_CHUNK = 1 << 20  # bytes read and hashed at a time
+VERIFY_THREADS = min(8, os.cpu_count() or 1)  # files checksummed in parallel at load
 
 
 class CorruptDatabaseError(DatabaseError):
@@ -644,7 +647,8 @@ class KeyframeDatabase:
 
     def write_snapshot(self, snapshot: DatabaseSnapshot, path: str | Path) -> None:
         """Write `snapshot` to the store at `path`, atomically: only the keyframes it lacks when the store is as this
-        database last wrote or loaded it, every keyframe otherwise. May run on another thread than the owner's."""
+        database last wrote or loaded it (nothing when it holds them all), every keyframe otherwise. May run on
+        another thread than the owner's."""
         if snapshot.owner is not self:
             raise DatabaseError("a snapshot can only be written by the database it was taken of")
         path = Path(path)
@@ -677,12 +681,16 @@ class KeyframeDatabase:
     def _write(self, snapshot: DatabaseSnapshot, path: Path) -> _Committed:
         """Commit `snapshot` to the store at `path`: appended to it, rewritten into it, or created (a v1 file converted)."""
         if (path / MANIFEST).is_file():
-            with contextlib.suppress(CorruptDatabaseError):  # a damaged store is replaced, as a damaged file would be
+            try:
                 manifest = _read_manifest(path)
-                prior = self._committed.get(os.path.realpath(path))
-                if prior is not None and manifest["revision"] == prior.revision and prior.count <= snapshot.count:
-                    return self._append_to_store(snapshot, path, manifest, prior)
-            return self._rewrite_store(snapshot, path)
+            except CorruptDatabaseError:  # a damaged store is replaced, as a damaged file would be
+                return self._rewrite_store(snapshot, path)
+            prior = self._committed.get(os.path.realpath(path))
+            if prior is None or manifest["revision"] != prior.revision:
+                return self._rewrite_store(snapshot, path)
+            if prior.count >= snapshot.count:  # the store already holds these keyframes (and maybe more)
+                return prior
+            return self._append_to_store(snapshot, path, manifest, prior)
         if path.is_dir() and any(path.iterdir()):
             raise DatabaseError(f"{path} is a directory but not a keyframe store (no {MANIFEST}); not writing into it")
         if path.is_file() and not _looks_like_v1(path):
@@ -691,8 +699,6 @@ class KeyframeDatabase:
 
     def _append_to_store(self, snapshot: DatabaseSnapshot, store: Path, manifest: dict, prior: _Committed) -> _Committed:
         """Write the keyframes after `prior.count` as a new segment, merge the newest ones when due, commit the manifest."""
-        if snapshot.count == prior.count:
-            return prior
         entries, written = list(manifest["segments"]), []
         try:
             written.append(_write_segment(store, snapshot, prior.count, snapshot.count))
@@ -777,6 +783,10 @@ class KeyframeDatabase:
         manifest = _read_manifest(store)
         schema = manifest["schema"]
         _check_schema(store, schema, expected)
+        files = [(store / e["name"] / file, listed) for e in manifest["segments"] for file, listed in e["files"].items()]
+        with ThreadPoolExecutor(max(1, min(VERIFY_THREADS, len(files)))) as pool:  # hashing and reads release the GIL
+            for _ in pool.map(lambda checked: _check_file(*checked), files):  # the first damaged file, in store order
+                pass
         db = cls(schema, index)
         segments = []
         for entry in manifest["segments"]:
@@ -959,11 +969,10 @@ def _read_manifest(store: Path) -> dict:
 
 
 def _load_segment(store: Path, entry: dict, schema: DatabaseSchema) -> tuple[_Segment, dict[str, np.ndarray]]:
-    """A listed segment, every file checked against the manifest: mapped descriptors and clouds, the other arrays read."""
+    """A listed segment whose files were checked: mapped descriptors and clouds, the other arrays read."""
     rows = {}
     for file, (shape, dtype) in _segment_files(schema, entry["count"], entry["points"]).items():
         path = store / entry["name"] / file
-        _check_file(path, entry["files"][file])
         rows[file.removesuffix(".npy")] = _open_npy(path, shape, dtype, mmap=file in ("descriptors.npy", "clouds.npy"))
     sizes = rows.pop("cloud_sizes")
     if (sizes < -1).any() or np.maximum(sizes, 0).sum() != entry["points"]:
@@ -998,9 +1007,10 @@ def _check_file(path: Path, listed: dict) -> None:
         if size != listed["bytes"]:
             raise CorruptDatabaseError(f"keyframe store file {path} has {size} bytes, its manifest lists {listed['bytes']} "
                                        "(truncated or damaged)")
-        digest = hashlib.sha256()
-        while block := f.read(_READ_CHUNK):
-            digest.update(block)
+        digest, buffer = hashlib.sha256(), bytearray(_HASH_CHUNK)  # one small buffer: no large allocations kept
+        view = memoryview(buffer)
+        while got := f.readinto(buffer):
+            digest.update(view[:got])
     if digest.hexdigest() != listed.get("sha256"):
         raise CorruptDatabaseError(f"keyframe store file {path}: checksum mismatch, its contents are damaged")
 

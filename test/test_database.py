@@ -411,6 +411,9 @@ def test_a_snapshot_written_on_another_thread_holds_exactly_what_it_saw(tmp_path
     for j in range(len(rec.db)):  # saved rows read back from the adopted segments, the rest from memory
         np.testing.assert_array_equal(rec.db.cloud(j), cloud_of(j).astype(np.float16).astype(np.float32))
     np.testing.assert_array_equal(rec.db.descriptors(range(len(rec.db))), keys[: len(rec.db)])
+    rec.db.save(path)
+    rec.db.write_snapshot(snap, path)  # an older snapshot written late: the store already holds it, nothing is lost
+    assert len(KeyframeDatabase.load(path, LEARNED)) == len(rec.db) > len(snap)
     with pytest.raises(DatabaseError, match="only be written by the database it was taken of"):
         KeyframeDatabase(LEARNED).write_snapshot(snap, tmp_path / "other.lprdb")
 

@@ -12,11 +12,11 @@ worst add). "rebuilt": the tree just rebuilt still holds the excluded 30 s, its 
 Store rows (format version 2, warm page cache, one process per load so its RSS is its own): "save all" writes the
 whole database to a new store, "save +300" appends 300 keyframes to it (the autosave path), "snapshot" is what the
 worker pays for a save run on another thread, "load" is `open_database` in a fresh process (rss_mb: that process's
-resident memory after it; id_map_s: the detector's id -> index map built with `keyframe(i)` calls, ids_s: with
-`keyframe_ids()`). "clouds" rows: keyframes with 4-8k-point clouds (float16) and 20x60 descriptors, RSS of a fresh
-process after adding them, after saving (the saved rows then read from memory-mapped segments), and after loading
-the store in another fresh process and then reading every cloud once (mapped pages count in RSS but are the page
-cache's to reclaim).
+resident memory after it, rss_before_mb: before it; id_map_s: the detector's id -> index map built with
+`keyframe(i)` calls, ids_s: with `keyframe_ids()`). "clouds" rows: keyframes with 4-8k-point clouds (float16) and
+20x60 descriptors: RSS growth of a fresh process after adding them, after saving (the saved rows are then read from
+memory-mapped segments) and its peak during the save; then a fresh process loads the store and reads every cloud
+once (its mapped pages count in VmRSS but are the page cache's to reclaim; anon_*: the private memory, RssAnon).
 
 Kill -9 soak (`python -m lpr_ros.benchmarks.database soak --runs 50`, for `make soak`): a child process adds
 keyframes with clouds and saves, over and over; it is SIGKILLed at a random moment, the store is loaded (leftovers
@@ -222,7 +222,8 @@ def store_rows(kind: KeyKind, db: KeyframeDatabase, keys: np.ndarray, repeat: in
             snap_s.append(time.perf_counter() - t0)
         rows.append(BenchRow(SUITE, f"{kind.label} snapshot n={len(db)}", Timing.from_seconds(snap_s)))
         loads = [_child("measure-load", str(path), kind.label) for _ in range(3)]
-        extra = {name: round(float(np.median([m[name] for m in loads])), 3) for name in ("rss_mb", "id_map_s", "ids_s")}
+        names = ("rss_before_mb", "rss_mb", "id_map_s", "ids_s")
+        extra = {name: round(float(np.median([m[name] for m in loads])), 3) for name in names}
         rows.append(BenchRow(SUITE, f"{kind.label} load n={loads[0]['n']}", Timing.from_seconds([m["load_s"] for m in loads]),
                              extra))
     return rows
@@ -242,7 +243,8 @@ def cloud_rows(n: int, seed: int = 0) -> list[BenchRow]:
                   "rss_added_mb": built["rss_added_mb"], "rss_saved_mb": built["rss_saved_mb"],
                   "save_peak_extra_mb": built["save_peak_extra_mb"]}),
         BenchRow(SUITE, f"clouds load n={n}", timing,
-                 {"rss_mb": loaded["rss_mb"], "rss_all_clouds_read_mb": loaded["rss_clouds_mb"],
+                 {"rss_before_mb": loaded["rss_before_mb"], "rss_mb": loaded["rss_mb"],
+                  "rss_all_clouds_read_mb": loaded["rss_clouds_mb"], "anon_all_clouds_read_mb": loaded["rss_anon_clouds_mb"],
                   "cloud_read_ms": loaded["cloud_read_ms"]}),
     ]
 
@@ -256,7 +258,7 @@ def _child(*args: str) -> dict:
 
 
 def _rss_mb(field: str = "VmRSS") -> float:
-    """This process's resident (VmRSS) or peak resident (VmHWM) memory, in MiB (Linux)."""
+    """This process's resident (VmRSS), peak resident (VmHWM) or private resident (RssAnon) memory, in MiB (Linux)."""
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith(field + ":"):
             return round(int(line.split()[1]) / 1024, 1)
@@ -276,10 +278,11 @@ def _measure_load(path: str, label: str) -> dict:
     schema = json.loads((Path(path) / MANIFEST).read_text())["schema"]
     schema = DatabaseSchema(**schema)
     index = DEFAULT_INDEX.get(label, "kdtree")
+    base = _rss_mb()
     t0 = time.perf_counter()
     db, _ = open_database(path, schema, index)
     load_s = time.perf_counter() - t0
-    result = {"n": len(db), "load_s": load_s, "rss_mb": _rss_mb()}
+    result = {"n": len(db), "load_s": load_s, "rss_mb": _rss_mb(), "rss_before_mb": base}
     t0 = time.perf_counter()
     {db.keyframe(i).keyframe_id: i for i in range(len(db))}
     result["id_map_s"] = time.perf_counter() - t0
@@ -291,7 +294,7 @@ def _measure_load(path: str, label: str) -> dict:
         for i in range(len(db)):
             db.cloud(i)
         result["cloud_read_ms"] = (time.perf_counter() - t0) * 1e3 / max(1, len(db))
-        result["rss_clouds_mb"] = _rss_mb()
+        result["rss_clouds_mb"], result["rss_anon_clouds_mb"] = _rss_mb(), _rss_mb("RssAnon")
     return result
 
 
