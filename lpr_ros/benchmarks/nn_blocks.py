@@ -2,6 +2,8 @@
 
 Points are a random subset of KITTI object frame 000000 when the real data is present, else a synthetic street-like
 cloud. Baselines: open3d's FPS alone (which loses the order), the textbook numpy FPS loop and torch brute-force kNN.
+The octant search runs on the subset scaled into [-1, 1]; a raw scan is densest near the sensor, so r=0.1 holds far
+more pairs (`pairs`) than on a ground-removed submap.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from lpr_core.nn import neighbors
 from lpr_core.nn.neighbors import knn, octant_search
@@ -57,7 +60,9 @@ def run(options: BenchOptions) -> list[BenchRow]:
         scaled = subset(4096)
         scaled = (scaled - scaled.mean(0)) / np.abs(scaled - scaled.mean(0)).max()  # [-1, 1], as MPOE-Net sees it
         ref = torch.from_numpy(scaled.astype(np.float32))[None]
-        add("octant_search 2048 in 4096, r=0.1", lambda: octant_search(ref[:, :2048], ref, 0.1), points=4096, queries=2048)
+        pairs = int(cKDTree(scaled[:2048]).count_neighbors(cKDTree(scaled), 0.1))  # its cost is linear in these
+        add("octant_search 2048 in 4096, r=0.1", lambda: octant_search(ref[:, :2048], ref, 0.1), points=4096, queries=2048,
+            pairs=pairs)
     finally:
         torch.set_num_threads(threads)
     return rows
