@@ -55,7 +55,8 @@ def aligned_max(directions: torch.Tensor, support: torch.Tensor, idx: torch.Tens
     max of theta alone (the surface convolution). -> (B, N, C).
 
     On the CPU without autograd it runs in chunks of points with in-place products, so the (chunk, K, C) block
-    stays in cache (measured ~5x faster than the whole (N, K, C) tensor at 4096 x 20 x 64)."""
+    stays in cache and the buffers are reused (measured several times faster here than the whole (N, K, C)
+    tensor at 4096 x 20 x 64)."""
     B, N, K, _ = directions.shape
     C = support.shape[1]
     unit = nn.functional.normalize(support, dim=0)
@@ -70,12 +71,15 @@ def aligned_max(directions: torch.Tensor, support: torch.Tensor, idx: torch.Tens
     if rows is not None:
         flat_rows = rows.reshape(B * N, C)
         flat_idx = (idx + torch.arange(B, device=idx.device).view(B, 1, 1) * rows.shape[1]).reshape(B * N * K)
-    step = max(1, CHUNK_ELEMENTS // (K * C))
+    step = max(1, min(B * N, CHUNK_ELEMENTS // (K * C)))
+    theta_buf = torch.empty(step * K, C, dtype=directions.dtype, device=directions.device)  # reused: no page faults
+    rows_buf = torch.empty_like(theta_buf) if rows is not None else None
     for lo in range(0, B * N, step):
         hi = min(lo + step, B * N)
-        theta = torch.mm(flat_dirs[lo * K: hi * K], unit).relu_()
+        n = (hi - lo) * K
+        theta = torch.mm(flat_dirs[lo * K: hi * K], unit, out=theta_buf[:n]).relu_()
         if rows is not None:
-            theta.mul_(flat_rows.index_select(0, flat_idx[lo * K: hi * K]))
+            theta.mul_(torch.index_select(flat_rows, 0, flat_idx[lo * K: hi * K], out=rows_buf[:n]))
         torch.amax(theta.view(hi - lo, K, C), dim=1, out=out[lo:hi])
     return out.view(B, N, C)
 
