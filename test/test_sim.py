@@ -1,6 +1,7 @@
 """The LiDAR simulator as a user sees it: scans with a real sensor's ring structure and ranges, images that match
 the scans, drives whose revisits are where the trajectory puts them and look like the same place, drifting
-odometry, determinism per seed, and a world that keeps the road clear."""
+odometry, determinism per seed, a world that keeps the road clear, curved streets, sessions, randomisation,
+traffic, intensity, and realism statistics that approach the real scans'."""
 
 from __future__ import annotations
 
@@ -11,9 +12,20 @@ import pytest
 from scipy.spatial import cKDTree
 
 from lpr_core.errors import ConfigError, FileFormatError
-from lpr_core.evaluation import revisit_segments
+from lpr_core.evaluation import LoopProtocol, revisit_segments
 from lpr_core.geometry import pose_yaw, wrap_angle
-from lpr_core.sim import SENSOR_NAMES, SENSORS, SIM_PROTOCOL, Drive, Frame, SimConfig, get_sensor, simulate_drive
+from lpr_core.sim import (
+    RANDOM_RANGES,
+    SENSOR_NAMES,
+    SENSORS,
+    SIM_PROTOCOL,
+    START_STAMP_NS,
+    Drive,
+    Frame,
+    SimConfig,
+    get_sensor,
+    simulate_drive,
+)
 from lpr_core.sim.materials import Material
 
 
@@ -52,7 +64,7 @@ def hdl64() -> Drive:
 @pytest.fixture(scope="module")
 def loop() -> Drive:
     """Laps around a block, 1.5 m between scans so that 200 scans close the loop."""
-    return simulate_drive(SimConfig(seed=5, scans=200, sensor="vlp16", camera=False, scan_spacing_m=1.5))
+    return simulate_drive(SimConfig(seed=5, scans=200, sensor="vlp16", camera=False, scan_spacing_m=1.5, trajectory="loop"))
 
 
 def test_hdl64_scan_has_kitti_like_point_count_ranges_and_fields(hdl64: Drive) -> None:
@@ -142,13 +154,14 @@ def test_reverse_revisit_runs_the_opposite_heading() -> None:
     assert np.median(lateral) > 0.5  # the other lane: a revisit is not the same pose
 
 
-def test_figure8_crosses_itself_at_right_angles() -> None:
+def test_figure8_crosses_itself_across_the_street_it_drove() -> None:
     drive = simulate_drive(SimConfig(seed=2, scans=250, sensor="vlp16", camera=False, scan_spacing_m=1.7, trajectory="figure8"))
     mask = drive.revisits()
     assert mask.any()
     yaw = np.array([pose_yaw(T) for T in drive.gt_poses])
     j = int(np.flatnonzero(mask)[0])
-    assert np.degrees(abs(wrap_angle(yaw[j] - yaw[nearest_older(drive, j)]))) == pytest.approx(90.0, abs=15.0)
+    crossing = np.degrees(abs(wrap_angle(yaw[j] - yaw[nearest_older(drive, j)])))
+    assert 45.0 < crossing < 135.0  # across, at the junction's angle (streets meet at 55-125 degrees)
 
 
 def test_a_revisit_sees_the_same_place_and_another_street_does_not(loop: Drive) -> None:
@@ -180,10 +193,11 @@ def test_camera_image_shows_the_scene_and_lidar_points_project_onto_matching_sur
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
     rgb = cam.image[uv[inside, 1], uv[inside, 0]].astype(float)
     material = frame.material[ahead][inside]
-    road, sidewalk = rgb[material == Material.ASPHALT], rgb[material == Material.CONCRETE]
-    assert len(road) > 1000 and len(sidewalk) > 100
+    road, sidewalk, leaves = (rgb[material == m] for m in (Material.ASPHALT, Material.CONCRETE, Material.FOLIAGE))
+    assert len(road) > 1000 and len(sidewalk) > 100 and len(leaves) > 100
     assert np.median(road.mean(axis=1)) < 110 and np.median(np.ptp(road, axis=1)) < 20  # dark grey asphalt
-    assert np.median(sidewalk.mean(axis=1)) > np.median(road.mean(axis=1)) + 30  # under light concrete
+    assert np.median(sidewalk.mean(axis=1)) > np.median(road.mean(axis=1)) + 8  # lighter concrete (trees shade it)
+    assert np.median(leaves[:, 1] - leaves[:, 0]) > 8 > abs(np.median(road[:, 1] - road[:, 0]))  # green crowns, grey road
 
 
 def test_odometry_drifts_a_few_percent_but_stays_near_ground_truth(loop: Drive) -> None:
@@ -246,3 +260,199 @@ def test_a_kitti_path_file_that_is_not_poses_is_refused(tmp_path: Path) -> None:
 
 def test_every_sensor_the_cli_offers_has_a_model() -> None:
     assert set(SENSOR_NAMES) == set(SENSORS)
+
+
+# --- the default drive ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tour() -> Drive:
+    """The default drive's route and world (VLP-16 without camera: the route does not depend on the sensor)."""
+    return simulate_drive(SimConfig(sensor="vlp16", camera=False))
+
+
+def test_default_drive_revisits_three_times_after_the_node_window_once_in_reverse(tour: Drive) -> None:
+    from lpr_ros.commands.sim import suggested_window
+
+    assert SimConfig().trajectory == "tour" and tour.duration_s >= 60.0
+    node_window = LoopProtocol(exclusion_window_s=30.0)
+    mask = tour.revisits(node_window)
+    segments = [(a, b) for a, b in revisit_segments(mask) if b - a >= 10]
+    assert len(segments) >= 3, segments
+    pos, yaw = tour.gt_poses[:, :3, 3], np.array([pose_yaw(T) for T in tour.gt_poses])
+    headings = []
+    for a, b in segments:
+        j = (a + b) // 2
+        older = np.flatnonzero(tour.stamps_ns < tour.stamps_ns[j] - 30e9)
+        i = older[np.argmin(np.linalg.norm(pos[older] - pos[j], axis=1))]
+        assert np.linalg.norm(pos[i] - pos[j]) < 3.0 and (tour.stamps_ns[j] - tour.stamps_ns[i]) * 1e-9 > 30.0
+        headings.append(np.degrees(abs(wrap_angle(yaw[j] - yaw[i]))))
+    assert sum(h > 150.0 for h in headings) == 1, headings  # one revisit the other way round
+    assert sum(h < 30.0 for h in headings) >= 2, headings
+    assert suggested_window(tour) is None  # the node's default window suits it: params.yaml sets none
+
+
+def test_streets_curve_and_meet_off_the_right_angle(tour: Drive) -> None:
+    from lpr_core.sim.roads import GridRoads
+
+    roads = tour.world.roads
+    assert isinstance(roads, GridRoads)
+    c = len(roads.x_lines) // 2
+    angles, sags = [], []
+    for i in range(c - 3, c + 4):
+        for j in range(c - 3, c + 4):
+            ax = roads.junctions[i, j + 1] - roads.junctions[i, j]
+            ay = roads.junctions[i + 1, j] - roads.junctions[i, j]
+            angles.append(np.degrees(np.arccos(ax @ ay / np.linalg.norm(ax) / np.linalg.norm(ay))))
+            for edge in (roads.edge((i, j), (i, j + 1)), roads.edge((i, j), (i + 1, j))):
+                chord = (edge[-1] - edge[0]) / np.linalg.norm(edge[-1] - edge[0])
+                off = edge - edge[0]
+                sags.append(np.max(np.abs(chord[0] * off[:, 1] - chord[1] * off[:, 0])))  # bow of a street off its chord
+    assert max(abs(a - 90.0) for a in angles) > 10.0 and max(sags) > 1.5
+    # a street's clearance agrees with a brute-force distance to its densely sampled centreline
+    points = np.random.default_rng(0).uniform(-150, 150, size=(400, 2))
+    dense, half = [], []
+    for family, widths in ((0, roads.hw_x), (1, roads.hw_y)):
+        for k in range(c - 5, c + 6):
+            dense.append(roads.line_points(family, k, np.arange(-400.0, 400.0, 0.05)))
+            half.append(np.full(len(dense[-1]), widths[k]))
+    dense, half = np.concatenate(dense), np.concatenate(half)
+    dist, idx = cKDTree(dense).query(points, k=2000)  # 100 m of street around each point: every street near it
+    brute = (dist - half[idx]).min(axis=1)
+    near = brute < 10.0
+    assert np.allclose(roads.clearance(points[near])[0], brute[near], atol=0.05)
+
+
+# --- sessions, pickling ------------------------------------------------------------------------------------------
+def test_a_later_session_drives_the_same_world_with_its_own_noise() -> None:
+    first = simulate_drive(SimConfig(seed=6, scans=30, sensor="vlp16", camera=False))
+    later = simulate_drive(SimConfig(seed=6, scans=30, sensor="vlp16", camera=False, start_stamp_ns=1_700_000_900_500_000_000))
+    assert later.stamps_ns[0] == 1_700_000_900_500_000_000 and np.all(np.diff(later.stamps_ns) == 100_000_000)
+    assert first.stamps_ns[0] == START_STAMP_NS
+    assert np.array_equal(first.world.mesh.vertices, later.world.mesh.vertices)  # the same streets
+    assert np.max(np.linalg.norm(first.gt_poses[:, :2, 3] - later.gt_poses[:, :2, 3], axis=1)) < 3.0  # the same route
+    a, b = first.frame(5).scan, later.frame(5).scan
+    assert len(a) != len(b) or not np.array_equal(a.points, b.points)  # its own noise and wander
+
+
+def test_a_drive_pickles_as_its_config_and_rebuilds_the_same_frames() -> None:
+    import pickle
+
+    drive = simulate_drive(SimConfig(seed=8, scans=3, sensor="vlp16", camera=False, randomize=True))
+    blob = pickle.dumps(drive)
+    assert len(blob) < 10_000  # the configuration, not the world
+    again = pickle.loads(blob)
+    assert again.config == drive.config and not again.config.randomize  # the drawn values travel
+    assert np.array_equal(again.frame(2).scan.points, drive.frame(2).scan.points)
+    world = pickle.loads(pickle.dumps(drive.world))
+    assert np.array_equal(world.mesh.triangles, drive.world.mesh.triangles)
+
+
+# --- randomisation -------------------------------------------------------------------------------------------------
+def test_randomize_draws_every_listed_field_per_seed_within_its_range() -> None:
+    a, b = SimConfig(seed=1, randomize=True).resolved(), SimConfig(seed=2, randomize=True).resolved()
+    assert a == SimConfig(seed=1, randomize=True).resolved()
+    assert SimConfig(seed=1).resolved() == SimConfig(seed=1)  # off by default: today's look
+    for name, spec in RANDOM_RANGES.items():
+        value = getattr(a, name)
+        assert (value in spec) if name == "intensity_max" else (spec[0] <= value <= spec[1]), name
+    assert sum(getattr(a, n) != getattr(b, n) for n in RANDOM_RANGES) >= len(RANDOM_RANGES) - 1
+
+
+def asphalt_near(frame: Frame) -> np.ndarray:
+    road = (frame.material == Material.ASPHALT) & (np.linalg.norm(frame.scan.points[:, :2], axis=1) < 8.0)
+    return frame.scan.points[road].astype(np.float64)
+
+
+def test_mount_height_and_tilt_move_the_road_in_the_sensor_frame() -> None:
+    base = dict(seed=3, scans=2, sensor="hdl64", camera=False)
+    high = simulate_drive(SimConfig(**base, mount_height_m=2.0)).frame(0)
+    assert np.median(asphalt_near(high)[:, 2]) == pytest.approx(-2.0, abs=0.1)
+    tilted = asphalt_near(simulate_drive(SimConfig(**base, mount_pitch_deg=4.0)).frame(0))
+    level = asphalt_near(simulate_drive(SimConfig(**base)).frame(0))
+
+    def road_pitch(p: np.ndarray) -> float:  # slope of z along x of a plane fitted to the road points
+        coef, *_ = np.linalg.lstsq(np.c_[p[:, :2], np.ones(len(p))], p[:, 2], rcond=None)
+        return float(np.degrees(np.arctan(coef[0])))
+
+    assert road_pitch(tilted) - road_pitch(level) == pytest.approx(4.0, abs=1.0)  # +pitch is nose down: the road ahead rises
+
+
+def test_dropout_noise_and_intensity_settings_change_what_they_should() -> None:
+    base = dict(seed=3, scans=2, sensor="vlp16", camera=False)
+    plain = simulate_drive(SimConfig(**base)).frame(1)
+    lossy = simulate_drive(SimConfig(**base, dropout=0.5)).frame(1)
+    assert 0.4 < len(lossy.scan) / len(plain.scan) < 0.6
+    noisy = simulate_drive(SimConfig(**base, range_noise_scale=10.0)).frame(1)
+
+    def road_roughness(frame: Frame) -> float:
+        p = asphalt_near(frame)
+        coef, *_ = np.linalg.lstsq(np.c_[p[:, :2], np.ones(len(p))], p[:, 2], rcond=None)
+        return float(np.std(p[:, 2] - np.c_[p[:, :2], np.ones(len(p))] @ coef))
+
+    assert road_roughness(noisy) > 2.0 * road_roughness(plain)
+    unit = simulate_drive(SimConfig(**base, intensity_max=1.0)).frame(1).scan.intensity
+    assert unit.max() <= 1.0 and np.allclose(unit * 255.0, plain.scan.intensity, atol=1e-3)  # the same reading, rescaled
+    counts = simulate_drive(SimConfig(**base, intensity_max=65535.0)).frame(1).scan.intensity
+    assert counts.max() > 255.0 and np.allclose(counts / 65535.0, unit, atol=1.0 / 255)
+    dim = simulate_drive(SimConfig(**base, intensity_gain=0.5)).frame(1).scan.intensity
+    assert np.median(dim[dim > 0]) < 0.7 * np.median(plain.scan.intensity[plain.scan.intensity > 0])
+
+
+def test_parked_car_and_vegetation_density_fill_the_streets() -> None:
+    def triangles(drive: Drive, material: Material) -> int:
+        return int((drive.world.mesh.material == material).sum())
+
+    base = dict(seed=9, scans=120, sensor="vlp16", camera=False)
+    none, sparse, normal, dense = (simulate_drive(SimConfig(**base, parked_car_density=d, vegetation_density=d))
+                                   for d in (0.0, 0.4, 1.0, 2.0))
+    assert triangles(none, Material.CAR_PAINT) == 0
+    assert triangles(sparse, Material.CAR_PAINT) < triangles(normal, Material.CAR_PAINT) < triangles(dense, Material.CAR_PAINT)
+    assert triangles(none, Material.BARK) == 0  # no trees (hedges stay: they are lot fronts)
+    assert triangles(sparse, Material.FOLIAGE) < triangles(normal, Material.FOLIAGE) < triangles(dense, Material.FOLIAGE)
+
+
+def test_moving_cars_drive_the_streets_and_show_in_the_scans() -> None:
+    base = dict(seed=4, scans=40, sensor="vlp16", camera=False)
+    static, busy = simulate_drive(SimConfig(**base)), simulate_drive(SimConfig(**base, moving_cars=40))
+    assert static.traffic is None and len(busy.traffic) == 40
+    assert np.array_equal(static.world.mesh.vertices, busy.world.mesh.vertices)  # traffic is not part of the world
+    a, b = busy.traffic.overlay(0.0).mesh.vertices, busy.traffic.overlay(1.0).mesh.vertices
+    assert len(a) == len(b) and 4.0 < np.median(np.linalg.norm(a - b, axis=1)) < 13.0  # 5-12 m/s
+    ego = busy.gt_poses[0, :2, 3]
+    near = busy.traffic.overlay(0.0, ego).mesh.vertices
+    assert len(near) == 0 or np.min(np.linalg.norm(near[:, :2] - ego, axis=1)) > 3.0  # none drives through the sensor
+    seen = 0
+    for i in (0, 20, 39):
+        p, q = busy.frame(i), static.frame(i)
+        seen += int(((p.material == Material.CAR_PAINT).sum() - (q.material == Material.CAR_PAINT).sum()) > 20)
+    assert seen >= 1
+
+
+# --- intensity and realism -----------------------------------------------------------------------------------------
+def test_intensity_falls_with_range_and_weak_far_returns_read_zero(hdl64: Drive) -> None:
+    frames = [hdl64.frame(i) for i in range(2)]
+    intensity = np.concatenate([f.scan.intensity for f in frames])
+    r = np.concatenate([np.linalg.norm(f.scan.points, axis=1) for f in frames])
+    material = np.concatenate([f.material for f in frames])
+    road = material == Material.ASPHALT
+    near, far = road & (r < 10.0) & (intensity > 0), road & (r > 25.0) & (intensity > 0)
+    assert np.median(intensity[far]) < np.median(intensity[near])
+    assert (intensity[r < 10.0] == 0).mean() < 0.06 < (intensity[r > 40.0] == 0).mean()
+    glass, sign = material == Material.GLASS, material == Material.SIGN
+    assert np.median(intensity[glass]) < np.median(intensity[road])
+    if sign.sum() > 5:
+        assert np.median(intensity[sign]) > np.median(intensity[road])
+
+
+def test_report_measures_sim_and_real_scans_and_the_gap_closes(real_data: Path, tmp_path: Path) -> None:
+    from lpr_core.sim.report import realism_report, simulated_set
+
+    sim = simulated_set(SimConfig(scans=120, camera=False), 3, "sim")
+    report = realism_report([sim], real_data, tmp_path)
+    assert report.markdown_path.read_text().count("|") > 40 and report.png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| ground share (z < -1.4 m) |" in report.table and "KITTI" in report.table and "MulRan" in report.table
+    sim_stats, kitti = report.stats[0], next(s for s in report.stats if "KITTI" in s.name)
+    assert kitti.ground_share == pytest.approx(0.63, abs=0.01) and kitti.sc_occupancy == pytest.approx(0.51, abs=0.01)
+    # before the realism work: ground share 0.78, occupancy 0.58, intensity 38/49/102 against KITTI's 0.63, 0.51, 23/77/112
+    assert sim_stats.ground_share < 0.74
+    assert abs(sim_stats.intensity_pct[1] - kitti.intensity_pct[1]) < 12 and sim_stats.intensity_zero_share > 0.02
+    assert sim_stats.intensity_pct[0] < 35  # KITTI's dark tail (dark cars, glass, far returns)

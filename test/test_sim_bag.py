@@ -108,3 +108,54 @@ def test_an_empty_bag_directory_is_filled(tmp_path: Path) -> None:
     (tmp_path / "bag").mkdir()
     assert main(["sim", str(tmp_path), "--scans", "2", "--sensor", "vlp16", "--no-camera"]) == 0
     assert len(read_bag(tmp_path / "bag")["/points"]) == 2
+
+
+def rotation(axis: str, angle: float) -> np.ndarray:
+    """The right-handed rotation by angle (radians) about x, y or z."""
+    c, s = np.cos(angle), np.sin(angle)
+    return {"x": np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]),
+            "y": np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]),
+            "z": np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])}[axis]
+
+
+def test_params_file_carries_the_camera_extrinsic_that_composes_to_the_scans_calibration(sqlite_run: tuple[Path, str]) -> None:
+    from lpr_core.config import read_params_file
+
+    out, text = sqlite_run
+    params = read_params_file(out / "params.yaml")
+    assert str(out / "params.yaml") in text
+    x, y, z, roll, pitch, yaw = params["camera_extrinsic"]
+    # static_transform_publisher --x --y --z --roll --pitch --yaw: fixed axes, R = Rz(yaw) Ry(pitch) Rx(roll)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation("z", yaw) @ rotation("y", pitch) @ rotation("x", roll)
+    pose[:3, 3] = x, y, z
+    camera = simulate_drive(SimConfig(seed=4, scans=1, sensor="vlp16")).frame(0).scan.camera
+    np.testing.assert_allclose(np.linalg.inv(pose), camera.T_cam_lidar, atol=1e-9)
+    np.testing.assert_allclose(pose[:3, 2], [1.0, 0.0, 0.0], atol=1e-9)  # the optical axis is the LiDAR's +x
+    assert params["exclusion_window_s"] == 10.0  # a 0.6 s drive: the node's 30 s default window would find nothing
+
+
+def test_a_second_session_starts_at_the_given_stamp(tmp_path: Path) -> None:
+    assert main(["sim", str(tmp_path), "--scans", "3", "--sensor", "vlp16", "--no-camera", "--start-stamp",
+                 "1700000900.25"]) == 0
+    stamps = [scan.stamp_ns for _, scan in read_bag(tmp_path / "bag")["/points"]]
+    assert stamps == [1_700_000_900_250_000_000 + k * 100_000_000 for k in range(3)]
+    tum_stamps, _ = read_tum(tmp_path / "poses.tum")
+    assert list(tum_stamps) == stamps
+    assert "camera_extrinsic" not in (tmp_path / "params.yaml").read_text()  # no camera, no extrinsic
+
+
+@pytest.mark.parametrize("value", ["-5", "soon"])
+def test_a_bad_start_stamp_is_refused(tmp_path: Path, value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", str(tmp_path), "--scans", "2", "--no-camera", "--start-stamp", value]) == 2
+    assert "--start-stamp" in capsys.readouterr().err and not (tmp_path / "bag").exists()
+
+
+def test_report_prints_the_realism_table_and_draws_the_scans(real_data: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", "--report", str(tmp_path / "report"), "--report-scans", "2", "--scans", "40"]) == 0
+    text = capsys.readouterr().out
+    assert "| statistic |" in text and "Scan Context bin occupancy" in text and "intensity p10 / p50 / p90" in text
+    assert "KITTI" in text and (tmp_path / "report" / "realism.md").read_text().startswith("# Simulator realism")
+    assert (tmp_path / "report" / "realism.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (tmp_path / "report" / "bag").exists()

@@ -2,8 +2,9 @@
 RaycastingScene, and drives with revisits. The project's embedded default data (tests, demo, benchmarks, training).
 
     from lpr_core.sim import SimConfig, simulate_drive
-    drive = simulate_drive(SimConfig(seed=0, scans=300, sensor="hdl64", trajectory="loop"))
+    drive = simulate_drive(SimConfig(seed=0))  # the default tour: 800 HDL-64 scans with camera, 80 s, 3 revisits
     for frame in drive: ...  # frame.scan (with .camera), frame.gt_pose, frame.odom_pose
+    simulate_drive(SimConfig(seed=7, randomize=True))  # mount, noise, intensity scale, density drawn per seed
 
 Names resolve lazily, so that importing lpr_core.sim.config (the `lpr sim` parser does) stays light.
 """
@@ -17,10 +18,13 @@ _EXPORTS = {
     "SimConfig": "lpr_core.sim.config",
     "SENSOR_NAMES": "lpr_core.sim.config",
     "TRAJECTORY_NAMES": "lpr_core.sim.config",
+    "START_STAMP_NS": "lpr_core.sim.config",
+    "INTENSITY_SCALES": "lpr_core.sim.config",
+    "RANDOM_RANGES": "lpr_core.sim.config",
     "Drive": "lpr_core.sim.drive",
     "Frame": "lpr_core.sim.drive",
     "SIM_PROTOCOL": "lpr_core.sim.drive",
-    "START_STAMP_NS": "lpr_core.sim.drive",
+    "WorldSpec": "lpr_core.sim.world",
     "simulate_drive": "lpr_core.sim.drive",
     "CameraModel": "lpr_core.sim.camera",
     "LidarModel": "lpr_core.sim.lidar",

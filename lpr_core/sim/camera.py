@@ -14,7 +14,7 @@ import numpy as np
 
 from lpr_core.scan import CameraFrame
 from lpr_core.sim.materials import Material
-from lpr_core.sim.world import World
+from lpr_core.sim.world import Overlay, World
 
 # KITTI's Tr_velo_to_cam, rounded: the camera sits 0.27 m ahead of and 0.08 m below the LiDAR, looking along LiDAR +x.
 _R_CAM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # optical frame: z forward, x right, y down
@@ -41,6 +41,15 @@ class CameraModel:
     frame_id: str = "camera"
     render_stride: int = 2  # cast one ray per stride x stride pixels and upsample (2: a quarter of the rays)
 
+    def extrinsic_xyzrpy(self) -> list[float]:
+        """The camera (optical frame) pose in the LiDAR frame as the 6 numbers of the `camera_extrinsic` parameter:
+        x y z (m) roll pitch yaw (rad), R = Rz(yaw) Ry(pitch) Rx(roll), as static_transform_publisher names them."""
+        from scipy.spatial.transform import Rotation
+
+        T = np.linalg.inv(self.T_cam_lidar)
+        roll, pitch, yaw = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
+        return [float(v) for v in (*T[:3, 3], roll, pitch, yaw)]
+
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
@@ -64,11 +73,12 @@ def _pixel_rays(width: int, height: int, fx: float, fy: float, cx: float, cy: fl
     return d
 
 
-def render(world: World, camera: CameraModel, T_world_lidar: np.ndarray, stamp_ns: int, rng: np.random.Generator) -> CameraFrame:
-    """Render the RGB image the camera sees with the LiDAR at T_world_lidar."""
+def render(world: World, camera: CameraModel, T_world_lidar: np.ndarray, stamp_ns: int, rng: np.random.Generator,
+           overlay: Overlay | None = None) -> CameraFrame:
+    """Render the RGB image the camera sees with the LiDAR at T_world_lidar (and the moving objects of `overlay`)."""
     T_world_cam = T_world_lidar @ np.linalg.inv(camera.T_cam_lidar)
     rays = camera.pixel_rays() @ T_world_cam[:3, :3].T
-    image = shade_rays(world, T_world_cam[:3, 3], rays).reshape(*camera.render_shape, 3)
+    image = shade_rays(world, T_world_cam[:3, 3], rays, overlay).reshape(*camera.render_shape, 3)
     if camera.render_stride > 1:
         image = upsample(image, camera.render_stride, camera.height, camera.width)
     image += rng.standard_normal(image.shape, dtype=np.float32) * 2.0  # sensor noise
@@ -76,27 +86,27 @@ def render(world: World, camera: CameraModel, T_world_lidar: np.ndarray, stamp_n
     return CameraFrame(image=rgb, K=camera.K, D=np.zeros(5), T_cam_lidar=camera.T_cam_lidar.copy(), stamp_ns=int(stamp_ns))
 
 
-def shade_rays(world: World, origin: np.ndarray, rays: np.ndarray) -> np.ndarray:
+def shade_rays(world: World, origin: np.ndarray, rays: np.ndarray, overlay: Overlay | None = None) -> np.ndarray:
     """Colour (N x 3 float32, 0..255) seen along each unit ray from origin."""
-    hits = world.cast(np.broadcast_to(origin, rays.shape), rays)
+    hits = world.cast(np.broadcast_to(origin, rays.shape), rays, overlay)
     image = np.empty((len(rays), 3), dtype=np.float32)
     sky = ~hits.hit
     up = np.clip(rays[sky, 2], 0.0, 1.0)[:, None] ** 0.6
     image[sky] = SKY_HORIZON * (1 - up) + SKY_ZENITH * up
 
     h = np.flatnonzero(hits.hit)
-    dist, tri = hits.distance[h], hits.triangle[h]
+    dist, material = hits.distance[h], hits.material[h]
     normal = hits.normal[h] * -np.sign(np.einsum("ij,ij->i", hits.normal[h], rays[h]))[:, None]  # face the camera
     point = origin + dist[:, None] * rays[h]
-    base = world.mesh.color[tri].astype(np.float32)
-    window = world.in_window(point, normal, tri)
+    base = hits.color[h].astype(np.float32)
+    window = world.in_window(point, normal, material, hits.object_id[h])
     base[window] = WINDOW_COLOR + 0.25 * SKY_HORIZON * max(0.0, 1.0 - abs(world.sun[2]))
     sun_dot = np.clip(normal @ world.sun, 0.0, 1.0)
     lit = np.flatnonzero(sun_dot > 0)
     shadow = np.zeros(len(h), dtype=bool)
-    shadow[lit] = world.occluded(point[lit] + 0.02 * normal[lit], np.broadcast_to(world.sun, (len(lit), 3)))
+    shadow[lit] = world.occluded(point[lit] + 0.02 * normal[lit], np.broadcast_to(world.sun, (len(lit), 3)), overlay)
     shade = 0.45 + 0.15 * normal[:, 2] + 0.75 * sun_dot * ~shadow  # sky light + sun
-    paint = world.mesh.material[tri] == Material.LANE_PAINT
+    paint = material == Material.LANE_PAINT
     shade[paint] = np.maximum(shade[paint], 0.6)
     haze = (1.0 - np.exp(-dist / 350.0))[:, None]
     image[h] = base * shade[:, None] * (1 - haze) + SKY_HORIZON * haze

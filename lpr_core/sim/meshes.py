@@ -1,8 +1,8 @@
 """Triangle-mesh primitives (boxes, cylinders, cones, blobby spheres, gable roofs) and the builder that merges them.
 
 Each primitive is a unit template (built once with open3d.geometry, or by hand) scaled, turned and moved with
-numpy. The builder keeps per-triangle material, colour and object id, so a ray's primitive id tells the LiDAR
-and the camera what they hit.
+numpy. The builder keeps per-triangle material, colour, object id and LiDAR reflectivity, so a ray's primitive id
+tells the LiDAR and the camera what they hit.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ from functools import cache
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from lpr_core.sim.materials import REFLECTIVITY
 
 Mesh = tuple[np.ndarray, np.ndarray]  # (vertices V x 3 float64, triangles T x 3 int64)
 
@@ -25,6 +27,7 @@ class MeshArrays:
     material: np.ndarray  # T uint8 (lpr_core.sim.materials.Material)
     color: np.ndarray  # T x 3 uint8 RGB
     object_id: np.ndarray  # T int32 (one id per placed object; the ground is 0)
+    reflectivity: np.ndarray  # T float32: the surface's reflectivity at 905 nm (material base, varied per object)
 
 
 class MeshBuilder:
@@ -36,6 +39,7 @@ class MeshBuilder:
         self._material: list[np.ndarray] = []
         self._color: list[np.ndarray] = []
         self._object: list[np.ndarray] = []
+        self._reflectivity: list[np.ndarray] = []
         self._n_vertices = 0
         self._next_object = 1
 
@@ -49,10 +53,15 @@ class MeshBuilder:
         """Object ids handed out so far, plus one for the ground (id 0)."""
         return self._next_object
 
-    def add(self, mesh: Mesh, material: int | np.ndarray, color: np.ndarray | tuple[int, int, int], object_id: int = 0) -> None:
-        """Append a mesh; material and colour are one value for all its triangles or one per triangle."""
+    def add(self, mesh: Mesh, material: int | np.ndarray, color: np.ndarray | tuple[int, int, int], object_id: int = 0,
+            reflectivity: float | np.ndarray | None = None) -> None:
+        """Append a mesh; material, colour and reflectivity are one value for all its triangles or one per triangle
+        (reflectivity defaults to the material's)."""
         vertices, triangles = mesh
         n = len(triangles)
+        if reflectivity is None:
+            reflectivity = REFLECTIVITY[np.asarray(material, dtype=np.uint8)]
+        self._reflectivity.append(np.broadcast_to(np.asarray(reflectivity, dtype=np.float32), (n,)))
         self._vertices.append(np.asarray(vertices, dtype=np.float64))
         self._triangles.append(np.asarray(triangles, dtype=np.int64) + self._n_vertices)
         self._material.append(np.broadcast_to(np.asarray(material, dtype=np.uint8), (n,)))
@@ -67,6 +76,7 @@ class MeshBuilder:
             material=np.concatenate(self._material),
             color=np.concatenate(self._color),
             object_id=np.concatenate(self._object),
+            reflectivity=np.concatenate(self._reflectivity),
         )
 
 

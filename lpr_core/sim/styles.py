@@ -31,23 +31,44 @@ class StreetStyle:
     tree_spacing_m: Range | None  # street trees along the sidewalk, None: no street trees
     yard_trees: float  # trees per lot behind the sidewalk
     parking: float  # fraction of parking slots taken
-    boundary: tuple[str, ...]  # what may stand at the front of a lot: "wall", "fence", "hedge"
+    boundary: tuple[str, ...]  # what may stand at the front of a lot: "wall", "fence", "mesh", "hedge"
     lamp_spacing_m: Range
+    balconies: float = 0.0  # chance a building has balconies
+    relief: float = 0.0  # chance of pilasters and a cornice on the facade
+    wing: float = 0.0  # chance of a wing behind the building (an L-shaped footprint)
+    turned: float = 0.0  # chance the building stands turned off the street's line (detached houses)
+    arcade: float = 0.0  # chance the ground floor is recessed behind columns
+    bushes: float = 0.0  # shrubs per lot, in front yards and along lot fronts
+    clusters: float = 0.0  # tree clusters (3-8 trees with undergrowth) per lot
+    parking_lot: float = 0.0  # chance an empty lot is a car park
+    driveway: float = 0.0  # chance a front yard holds a car
+    utility_poles: float = 0.0  # chance a street side has wooden poles with wires
+    furniture: float = 0.0  # bins, cabinets and bollards per 100 m of sidewalk
 
 
 STYLES: tuple[StreetStyle, ...] = (
-    StreetStyle("downtown", 0.3, (12, 30), (14, 25), (12, 40), (0.0, 1.0), 0.05,
+    StreetStyle("downtown", 0.25, (12, 30), (14, 25), (12, 40), (0.0, 1.0), 0.05,
                 (Material.PLASTER, Material.BRICK, Material.GLASS), 0.5, 0.35, 0.4, 0.0,
-                (8, 12), 0.0, 0.6, (), (22, 30)),
-    StreetStyle("residential", 0.35, (8, 14), (8, 12), (4, 9), (3.0, 7.0), 0.2,
+                (8, 12), 0.2, 0.8, (), (22, 30),
+                balconies=0.35, relief=0.4, wing=0.3, arcade=0.15, bushes=0.3, parking_lot=0.2, furniture=4.0),
+    StreetStyle("residential", 0.3, (8, 14), (8, 12), (4, 9), (1.5, 5.0), 0.15,
                 (Material.PLASTER, Material.BRICK), 0.0, 0.1, 0.2, 0.6,
-                (9, 15), 0.8, 0.45, ("wall", "fence", "hedge"), (28, 40)),
-    StreetStyle("industrial", 0.2, (25, 50), (20, 35), (6, 12), (4.0, 12.0), 0.25,
+                (6, 11), 1.3, 0.75, ("wall", "fence", "hedge", "hedge"), (28, 40),
+                balconies=0.25, relief=0.1, wing=0.4, turned=0.4, bushes=3.0, clusters=0.15, driveway=0.35,
+                utility_poles=0.5, furniture=1.0),
+    StreetStyle("suburban", 0.15, (12, 20), (8, 12), (3.5, 7), (4.0, 9.0), 0.25,
+                (Material.PLASTER, Material.BRICK, Material.STONE), 0.0, 0.0, 0.3, 0.7,
+                (7, 12), 2.0, 0.6, ("hedge", "fence", "hedge", "mesh"), (30, 45),
+                balconies=0.1, wing=0.5, turned=0.6, bushes=4.0, clusters=0.35, driveway=0.5, utility_poles=0.6,
+                furniture=0.5),
+    StreetStyle("industrial", 0.15, (25, 50), (20, 35), (6, 12), (4.0, 12.0), 0.25,
                 (Material.METAL, Material.CONCRETE, Material.BRICK), 0.0, 0.0, 0.3, 0.0,
-                None, 0.1, 0.25, ("wall", "fence"), (30, 45)),
+                None, 0.4, 0.5, ("wall", "mesh", "mesh"), (30, 45),
+                relief=0.2, wing=0.5, bushes=0.8, clusters=0.1, parking_lot=0.5, utility_poles=0.4, furniture=1.5),
     StreetStyle("park", 0.15, (15, 25), (10, 15), (3, 6), (10.0, 25.0), 0.75,
                 (Material.STONE, Material.PLASTER), 0.0, 0.0, 0.0, 0.3,
-                (6, 10), 2.5, 0.2, ("fence", "hedge"), (25, 35)),
+                (5, 9), 2.5, 0.35, ("mesh", "hedge", "fence"), (25, 35),
+                bushes=3.0, clusters=0.8, furniture=1.5),
 )
 
 

@@ -1,13 +1,15 @@
-"""Drives with revisits: laps around a block, a figure-eight over two blocks, an out-and-back drive whose return
-leg revisits every place in the opposite direction, or a real KITTI path (poses.txt).
+"""Drives with revisits: the default tour over four blocks (revisits in the same and the opposite heading, each more
+than 30 s after the first pass), laps around a block, a figure-eight over two blocks, an out-and-back drive whose
+return leg revisits every place in the opposite direction, or a real KITTI path (poses.txt).
 
-A route is a list of waypoints (junction centres) turned into a smooth centreline (7 m corner radius, a bulb
-for a U-turn); the vehicle keeps a little right of it, wanders around that line by a few decimetres, and slows in
-turns, so that no revisit repeats a pose exactly.
+A route is a list of junctions turned into a smooth centreline along the (curved) streets between them (~7 m
+radius at turns, a bulb for a U-turn); the vehicle keeps a little right of it, wanders around that line by a few
+decimetres, and slows in turns, so that no revisit repeats a pose exactly.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,47 +53,74 @@ def parse_trajectory(spec: str) -> tuple[str, Path | None]:
 
 # --- routes on a street grid ---------------------------------------------------------------------------------------
 def grid_route(roads: GridRoads, kind: str, length_m: float, rng: np.random.Generator) -> np.ndarray:
-    """A dense centreline (M x 2) of at least length_m for 'loop', 'figure8' or 'reverse' on the grid."""
+    """A dense centreline (M x 2) of at least length_m for 'tour', 'loop', 'figure8' or 'reverse' on the grid."""
     c = len(roads.x_lines) // 2 - 1  # the four blocks around the origin have corners c..c+2
-    blocks = [(c + di, c + dj) for di in (0, 1) for dj in (0, 1)]
 
     def perimeter(b: tuple[int, int]) -> float:
-        return 2 * (roads.x_lines[b[0] + 1] - roads.x_lines[b[0]] + roads.y_lines[b[1] + 1] - roads.y_lines[b[1]])
+        i, j = b
+        return _route_length(roads, [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1), (i, j)])
 
-    if kind == "loop":  # laps around the smallest central block, so that a short drive already closes the loop
-        i, j = min(blocks, key=perimeter)
+    if kind == "tour":
+        junctions = _tour(roads, c, length_m)
+    elif kind == "loop":  # laps around the smallest central block, so that a short drive already closes the loop
+        i, j = min([(c + di, c + dj) for di in (0, 1) for dj in (0, 1)], key=perimeter)
         lap = [(i + 1, j), (i + 1, j + 1), (i, j + 1), (i, j)]
         if rng.random() < 0.5:  # clockwise instead
             lap = [(i, j), (i, j + 1), (i + 1, j + 1), (i + 1, j)]
-        route = _repeat(roads, [_mid(roads, lap[-1], lap[0])], lap, length_m)
+        junctions = _laps(roads, [lap[-1]], lap, length_m)
     elif kind == "figure8":  # two diagonal blocks, crossing straight through their shared corner (i+1, j+1)
         i, j = c, c
         lap = [(i + 1, j + 1), (i + 1, j + 2), (i + 2, j + 2), (i + 2, j + 1), (i + 1, j + 1), (i, j + 1), (i, j), (i + 1, j)]
-        route = _repeat(roads, [_mid(roads, (i + 1, j), (i + 1, j + 1))], lap, length_m)
+        junctions = _laps(roads, [(i + 1, j)], lap, length_m)
     elif kind == "reverse":  # out along a random walk, U-turn at the junction nearest half way, back the same way
         start = (c + 1, c + 1)
         heading = int(rng.integers(4))
         walk = _random_walk(roads, start, heading, 0.5 * length_m, rng)
         back = walk[-2::-1]
         beyond = _random_walk(roads, walk[0], _heading(walk[1], walk[0]), length_m, rng, avoid=set(walk[1:]))
-        points = [roads.intersection(*ij) for ij in [*walk, *back, *beyond[1:]]]
-        route = [0.5 * (points[0] + points[1]), *points[1:]]
+        junctions = [*walk, *back, *beyond[1:]]
     else:
         raise ConfigError(f"unknown grid trajectory {kind!r}")
-    return _centreline(np.array(route))
+    return _centreline(roads, junctions)
 
 
-def _mid(roads: GridRoads, a: tuple[int, int], b: tuple[int, int]) -> np.ndarray:
-    return 0.5 * (roads.intersection(*a) + roads.intersection(*b))
+def tour_junctions(a: int, b: int) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """The default drive over the 2 x 2 blocks with corners (a..a+2, b..b+2), starting half way along the bottom
+    street, and the outer lap that extends it. Counter-clockwise round the outside (8 streets), then on past the
+    start (revisit 1, same heading), north through the middle, right along the top and right again down the side
+    the lap drove up (revisit 2, in reverse), right through the middle and left down the lap's first side
+    (revisit 3, same heading); laps of the outside follow as far as the drive goes."""
+    lap = [(a + 2, b), (a + 2, b + 1), (a + 2, b + 2), (a + 1, b + 2), (a, b + 2), (a, b + 1), (a, b), (a + 1, b)]
+    tour = [(a, b), (a + 1, b), *lap,
+            (a + 1, b + 1), (a + 1, b + 2), (a + 2, b + 2), (a + 2, b + 1), (a + 1, b + 1), (a, b + 1), (a, b), (a + 1, b)]
+    return tour, lap
 
 
-def _repeat(roads: GridRoads, start: list[np.ndarray], lap: list[tuple[int, int]], length_m: float) -> list[np.ndarray]:
-    corners = [roads.intersection(*ij) for ij in lap]
-    lap_m = sum(np.linalg.norm(b - a) for a, b in zip(corners, corners[1:] + corners[:1], strict=True))
-    route = list(start)
-    for _ in range(int(np.ceil(length_m / lap_m)) + 1):
-        route += corners
-    return route
+TOUR_MIN_LAP_M = 380.0  # the outer lap of the tour: > 30 s at ~9 m/s, so its revisits clear the node's 30 s window
+
+
+def _tour(roads: GridRoads, c: int, length_m: float) -> list[tuple[int, int]]:
+    """The tour on the nearby 2 x 2 blocks whose whole tour is shortest among those with a lap of TOUR_MIN_LAP_M."""
+    options = []
+    for a in (c - 1, c, c + 1):
+        for b in (c - 1, c, c + 1):
+            tour, lap = tour_junctions(a, b)
+            options.append((_route_length(roads, [lap[-1], *lap]) >= TOUR_MIN_LAP_M, -_route_length(roads, tour), a, b))
+    _, _, a, b = max(options)
+    tour, lap = tour_junctions(a, b)
+    return _laps(roads, tour, lap, length_m)
+
+
+def _route_length(roads: GridRoads, junctions: list[tuple[int, int]]) -> float:
+    corners = np.array([roads.intersection(*ij) for ij in junctions])
+    return float(np.linalg.norm(np.diff(corners, axis=0), axis=1).sum())
+
+
+def _laps(roads: GridRoads, start: list[tuple[int, int]], lap: list[tuple[int, int]], length_m: float
+          ) -> list[tuple[int, int]]:
+    """start, then as many laps as a drive of length_m needs (and one more)."""
+    lap_m = _route_length(roads, [lap[-1], *lap])
+    return list(start) + lap * (int(np.ceil(length_m / lap_m)) + 1)
 
 
 def _random_walk(roads: GridRoads, start: tuple[int, int], heading: int, length_m: float, rng: np.random.Generator,
@@ -126,45 +155,76 @@ def _heading(a: tuple[int, int], b: tuple[int, int]) -> int:
     return _DIRECTIONS.index((b[0] - a[0], b[1] - a[1]))
 
 
-# --- smooth centrelines from waypoints -----------------------------------------------------------------------------
-def _centreline(waypoints: np.ndarray) -> np.ndarray:
-    """Waypoints -> dense polyline: straight legs, 7 m arcs at corners, a bulb at a U-turn, straight at crossings."""
-    out = [waypoints[0][None]]
-    pos = waypoints[0].astype(np.float64)
-    for k in range(1, len(waypoints) - 1):
-        a = _unit(waypoints[k] - waypoints[k - 1])
-        b = _unit(waypoints[k + 1] - waypoints[k])
-        turn = float(np.arctan2(a[0] * b[1] - a[1] * b[0], a @ b))
-        if abs(turn) < 1e-3:
-            continue
-        if abs(abs(turn) - np.pi) < 1e-3:
-            bulb = _uturn_bulb(UTURN_RADIUS_M, UTURN_RADIUS_M)
-            reach = bulb[:, 0].max() - UTURN_RADIUS_M  # put the bulb's circle on the junction centre
-            start = waypoints[k] - a * reach
-            out.append(_line(pos, start))
-            R = np.array([[a[0], -a[1]], [a[1], a[0]]])
-            out.append(bulb @ R.T + start)
-            pos = start
-            continue
-        d = TURN_RADIUS_M * np.tan(abs(turn) / 2)
-        arc_start = waypoints[k] - a * d
-        out.append(_line(pos, arc_start))
-        arc = _arc(arc_start, np.arctan2(a[1], a[0]), TURN_RADIUS_M, turn)
-        out.append(arc)
-        pos = waypoints[k] + b * d
-    out.append(_line(pos, waypoints[-1]))
+# --- smooth centrelines along the streets --------------------------------------------------------------------------
+def _centreline(roads: GridRoads, junctions: list[tuple[int, int]]) -> np.ndarray:
+    """Junctions -> a dense polyline along the (curved) streets between them, starting half way along the first
+    street: straight on through crossings, a ~7 m radius curve at turns, a bulb at a U-turn."""
+    legs = [roads.edge(a, b, STEP_M) for a, b in itertools.pairwise(junctions)]
+    arcs = [_arc_length(leg) for leg in legs]
+    begin = 0.5 * arcs[0][-1]
+    out = []
+    for k, (leg, arc) in enumerate(zip(legs, arcs, strict=True)):
+        end = arc[-1]
+        joint = None
+        if k + 1 < len(legs):
+            a, b = _tangent(leg, arc, end - 1.0, end), _tangent(legs[k + 1], arcs[k + 1], 0.0, 1.0)
+            turn = float(np.arctan2(a[0] * b[1] - a[1] * b[0], a @ b))
+            if abs(abs(turn) - np.pi) < 0.1:  # U-turn: a bulb that comes back to where it left, heading back
+                bulb = _uturn_bulb(UTURN_RADIUS_M, UTURN_RADIUS_M)
+                reach = bulb[:, 0].max() - UTURN_RADIUS_M  # put the bulb's circle on the junction centre
+                end = arc[-1] - reach
+                p = _at(leg, arc, end)
+                t = _tangent(leg, arc, end - 1.0, end)
+                joint, nxt_begin = bulb @ np.array([[t[0], -t[1]], [t[1], t[0]]]).T + p, reach
+            elif abs(turn) > 0.05:
+                d = TURN_RADIUS_M * np.tan(abs(turn) / 2)
+                end = arc[-1] - d
+                p0, t0 = _at(leg, arc, end), _tangent(leg, arc, end - 1.0, end)
+                p1, t1 = _at(legs[k + 1], arcs[k + 1], d), _tangent(legs[k + 1], arcs[k + 1], d, d + 1.0)
+                joint, nxt_begin = _bend(p0, t0, p1, t1), d
+            else:
+                nxt_begin = 0.0
+        out.append(_cut(leg, arc, begin, end))
+        if joint is not None:
+            out.append(joint)
+        if k + 1 < len(legs):
+            begin = nxt_begin
     dense = np.concatenate(out)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-6])
     return dense[keep]
 
 
+def _arc_length(poly: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+
+
+def _at(poly: np.ndarray, arc: np.ndarray, s: float) -> np.ndarray:
+    return np.array([np.interp(s, arc, poly[:, 0]), np.interp(s, arc, poly[:, 1])])
+
+
+def _tangent(poly: np.ndarray, arc: np.ndarray, s0: float, s1: float) -> np.ndarray:
+    return _unit(_at(poly, arc, s1) - _at(poly, arc, s0))
+
+
+def _cut(poly: np.ndarray, arc: np.ndarray, s0: float, s1: float) -> np.ndarray:
+    """The polyline between arc lengths s0 and s1, its ends interpolated."""
+    inner = poly[(arc > s0) & (arc < s1)]
+    return np.vstack([_at(poly, arc, s0), inner, _at(poly, arc, s1)])
+
+
+def _bend(p0: np.ndarray, t0: np.ndarray, p1: np.ndarray, t1: np.ndarray) -> np.ndarray:
+    """A near-circular cubic Bezier from p0 (heading t0) to p1 (heading t1), ~STEP_M between points."""
+    theta = abs(float(np.arctan2(t0[0] * t1[1] - t0[1] * t1[0], t0 @ t1)))
+    radius = np.linalg.norm(p1 - p0) / max(2 * np.sin(theta / 2), 1e-6)
+    h = 4.0 / 3.0 * np.tan(theta / 4) * radius
+    n = max(2, int(np.ceil(theta * radius / STEP_M)))
+    u = np.linspace(0.0, 1.0, n + 1)[1:-1, None]
+    c0, c1 = p0 + h * t0, p1 - h * t1
+    return (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * c0 + 3 * (1 - u) * u**2 * c1 + u**3 * p1
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
-
-
-def _line(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    n = max(1, int(np.ceil(np.linalg.norm(q - p) / STEP_M)))
-    return p + (q - p) * np.linspace(0.0, 1.0, n + 1)[1:, None]
 
 
 def _arc(p: np.ndarray, heading: float, radius: float, angle: float) -> np.ndarray:
@@ -188,7 +248,7 @@ def _uturn_bulb(r_swerve: float, r_loop: float) -> np.ndarray:
 # --- KITTI paths ---------------------------------------------------------------------------------------------------
 def kitti_centreline(poses_txt: Path, length_m: float) -> np.ndarray:
     """A KITTI poses.txt (3x4 camera poses, z forward, y down) -> the first length_m of its ground path, x forward, y left."""
-    from msg_adapters.readers import read_kitti_poses  # the one reader of the format (raises FileFormatError)
+    from lpr_core.io.readers import read_kitti_poses  # the one reader of the format (raises FileFormatError)
 
     poses = read_kitti_poses(poses_txt)
     if len(poses) < 2:
@@ -207,17 +267,31 @@ def kitti_centreline(poses_txt: Path, length_m: float) -> np.ndarray:
 
 
 # --- the vehicle on the route --------------------------------------------------------------------------------------
+def lane_line(centreline: np.ndarray, lane_offset_m: float, wander_m: np.ndarray | float = 0.0) -> np.ndarray:
+    """The line the vehicle follows: lane_offset_m (plus a wander, per centreline point) right of the centreline."""
+    tangent = np.gradient(centreline, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    return centreline + (lane_offset_m + np.asarray(wander_m))[..., None] * right
+
+
+def route_corridor(centreline: np.ndarray, lane_offset_m: float, length_m: float) -> np.ndarray:
+    """The lane line over the first length_m of the route (no wander): what the world is built around, the same
+    for every session of a seed whatever its wander and speed."""
+    lane = lane_line(centreline, lane_offset_m)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=1))])
+    s = np.arange(0.0, min(length_m, arc[-1]), 1.0)  # 1 m apart: distances to it are good to centimetres
+    return np.column_stack([np.interp(s, arc, lane[:, 0]), np.interp(s, arc, lane[:, 1])])
+
+
 def drive_along(name: str, centreline: np.ndarray, n_scans: int, spacing_m: float, lane_offset_m: float,
                 rng: np.random.Generator) -> Trajectory:
     """Sample n_scans + 1 vehicle poses along the centreline: ~spacing_m apart, slower in turns, wandering a little."""
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centreline, axis=0), axis=1))])
-    tangent = np.gradient(centreline, axis=0)
-    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
-    right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
     wavelengths = rng.uniform(20.0, 80.0, size=3)
     phases = rng.uniform(0, 2 * np.pi, size=3)
     wander = (WANDER_M / np.sqrt(3)) * np.sin(2 * np.pi * arc[:, None] / wavelengths + phases).sum(axis=1)
-    lane = centreline + (lane_offset_m + wander)[:, None] * right
+    lane = lane_line(centreline, lane_offset_m, wander)
     lane_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=1))])
     heading = np.unwrap(np.arctan2(*np.gradient(lane, axis=0).T[::-1]))
     curvature = np.abs(np.gradient(heading, lane_arc, edge_order=1))
