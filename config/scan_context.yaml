@@ -5,18 +5,24 @@
     model: scan_context
     checkpoint: ""
     device: cpu
-    distance_threshold: 0.13        # reference SC threshold (typical 0.1-0.2); lower = fewer, surer loops
+    num_threads: 2                  # torch threads (learned models only)
+    distance_threshold: 0.13        # reference SC threshold (typical 0.1-0.2); lower = fewer, surer candidates
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
-    top_k: 1                        # loop candidates published per query scan
+    top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
-    keyframe_distance_m: 0.0        # with odometry: keyframe after this much travel (0: every_n rule)
-    keyframe_rotation_deg: 0.0      # ... or this much rotation (0: off)
+    keyframe_distance_m: 1.0        # with odometry: a keyframe after this much travel (LIO-SAM, hdl_graph_slam: 1-2 m) ...
+    keyframe_rotation_deg: 10.0     # ... or this much rotation
+    novelty_threshold: 0.05         # without odometry: a scan this close to the last keyframe (robot standing still) is skipped
     min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
+    lidar_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # LiDAR pose in the odometry's child frame: x y z roll pitch yaw
+    verification: icp               # icp: verify candidates geometrically (relative pose + covariance); none: descriptor only
+    max_loop_rate_hz: 1.0           # at most this many published loops per second of message time (0: no limit)
     database_path: ""               # load at start, save atomically on shutdown and every autosave period
     autosave_period_s: 60.0
     database_index: kdtree          # kdtree: incremental cKDTree + exact tail; scan: exact matrix-vector search
     queue_size: 5                   # node only: scans waiting for the worker; beyond it the oldest are dropped
     diagnostics_period_s: 1.0       # node only: /diagnostics rate
+    sync_wait_s: 0.2                # node only: wait up to this long for the odometry (and image) stamped after a scan
     preprocessing:
       min_range_m: 0.0
       max_range_m: 80.0             # also the Scan Context radius
@@ -25,6 +31,11 @@
       sampling: none
       normalize: false
       seed: 0
+    icp:                            # geometric verification (lpr_core/verify): accept on fitness and inlier RMSE
+      voxel_size_m: 0.5             # stored keyframe clouds: one point per voxel
+      max_correspondence_m: 1.0
+      min_fitness: 0.5
+      max_rmse_m: 0.4
     scan_context:
       num_rings: 20
       num_sectors: 60

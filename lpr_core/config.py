@@ -10,18 +10,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
+import numpy as np
 import yaml
 
 from lpr_core.errors import ConfigError
 from lpr_core.preprocess import PreprocessConfig
 from lpr_core.resources import config_dir
-from lpr_core.typed import coerce, field_types
+from lpr_core.typed import coerce, field_types, from_values
+
+if TYPE_CHECKING:
+    from lpr_core.verify import VerificationConfig
 
 # Parameters of the live node only (queueing, diagnostics): `lpr replay` reads the same files and skips them.
-NODE_PARAMS: dict[str, Any] = {"queue_size": 5, "diagnostics_period_s": 1.0}
-NESTED = ("preprocessing", "model_params")  # DetectorConfig fields filled from dotted namespaces
+NODE_PARAMS: dict[str, Any] = {"queue_size": 5, "diagnostics_period_s": 1.0, "sync_wait_s": 0.2}
+NESTED = ("preprocessing", "icp", "model_params")  # DetectorConfig fields filled from dotted namespaces
 
 
 @dataclass(frozen=True)
@@ -44,7 +48,12 @@ class DetectorConfig:
     autosave_period_s: float = 60.0  # 0: save on shutdown only
     camera_slop_s: float = 0.05  # camera models: a scan pairs with the image nearest in stamp within this
     camera_extrinsic: tuple[float, ...] = ()  # camera pose in the LiDAR frame: x y z roll pitch yaw, or a 3x4 Tr_velo_to_cam
+    lidar_extrinsic: tuple[float, ...] = ()  # LiDAR pose in the odometry's child frame (x y z roll pitch yaw; () = identity)
+    verification: Literal["icp", "none"] = "icp"  # geometric verification of candidates against stored keyframe clouds
+    max_loop_rate_hz: float = 1.0  # at most this many accepted loops per second of message time (LIO-SAM takes 1/s; 0: no limit)
+    novelty_threshold: float = 0.0  # without odometry: a scan this close (descriptor distance) to the last keyframe is not one
     preprocessing: PreprocessConfig = field(default_factory=PreprocessConfig)
+    icp: dict[str, Any] = field(default_factory=dict)  # `icp.*`: lpr_core.verify.VerificationConfig fields
     model_params: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -56,6 +65,7 @@ class DetectorConfig:
         scalars = {name: kind for name, kind in field_types(cls).items() if name not in NESTED}
         values: dict[str, Any] = {}
         pre: dict[str, Any] = {}
+        icp: dict[str, Any] = {}
         model_params: dict[str, Any] = {}
         for name, value in params.items():
             head, _, rest = name.partition(".")
@@ -65,11 +75,13 @@ class DetectorConfig:
                 values[name] = coerce(value, scalars[name], name)
             elif head == "preprocessing" and rest:
                 pre[rest] = value
+            elif head == "icp" and rest:
+                icp[rest] = value
             elif head == model and rest:
                 model_params[rest] = value
             elif not rest or head not in _other_model_namespaces(model):
                 raise ConfigError(f"unknown parameter {name!r}")
-        config = cls(**values, preprocessing=PreprocessConfig.from_dict(pre), model_params=model_params)
+        config = cls(**values, preprocessing=PreprocessConfig.from_dict(pre), icp=icp, model_params=model_params)
         config.validate()
         return config
 
@@ -94,10 +106,18 @@ class DetectorConfig:
             raise ConfigError(f"num_threads must be >= 1 (got {self.num_threads})")
         if self.camera_slop_s < 0:
             raise ConfigError(f"camera_slop_s must be >= 0 (got {self.camera_slop_s})")
-        if self.camera_extrinsic:
-            from lpr_core.geometry import parse_extrinsic
+        if self.max_loop_rate_hz < 0 or self.novelty_threshold < 0:
+            raise ConfigError("max_loop_rate_hz and novelty_threshold must be >= 0")
+        from lpr_core.geometry import parse_extrinsic
 
+        if self.camera_extrinsic:
             parse_extrinsic(self.camera_extrinsic, "camera_extrinsic")
+        if cls.needs_camera and not self.camera_extrinsic:
+            raise ConfigError(f"model {self.model} needs camera_extrinsic: the camera's pose in the LiDAR frame "
+                              "(x y z roll pitch yaw), or the 12 numbers of a 3x4 Tr_velo_to_cam")
+        if self.lidar_extrinsic:
+            parse_extrinsic(self.lidar_extrinsic, "lidar_extrinsic")
+        self.verification_config()
         if self.checkpoint not in ("", UNTRAINED) and not Path(self.checkpoint).is_file():
             raise ConfigError(f"checkpoint {self.checkpoint!r} does not exist")
         if learned:
@@ -106,6 +126,19 @@ class DetectorConfig:
             resolve_checkpoint(self.model, self.checkpoint)  # no shipped checkpoint: says how to get one
         elif self.checkpoint == UNTRAINED:
             raise ConfigError(f"model {self.model} is training-free: leave checkpoint empty")
+
+
+    def verification_config(self) -> VerificationConfig:
+        """The `icp.*` parameters as the verifier's typed configuration (lpr_core.verify imports open3d: lazily)."""
+        from lpr_core.verify import VerificationConfig
+
+        return from_values(VerificationConfig, self.icp, "icp")
+
+    def lidar_pose_in_child(self) -> np.ndarray:
+        """The LiDAR's pose in the odometry's child frame (identity when lidar_extrinsic is not set)."""
+        from lpr_core.geometry import parse_extrinsic
+
+        return parse_extrinsic(self.lidar_extrinsic, "lidar_extrinsic") if self.lidar_extrinsic else np.eye(4)
 
 
 def _other_model_namespaces(model: str) -> set[str]:

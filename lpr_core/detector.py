@@ -1,10 +1,11 @@
 """LoopClosureDetector: the one object the live node and `lpr replay` both drive.
 
-    scan -> keyframe policy -> preprocess -> describe -> query the database (older than the exclusion window)
-         -> re-rank with the model's distance -> candidates under the threshold -> add the keyframe
+    scan -> keyframe policy -> model.prepare -> describe -> (novel?) -> query the database (older than the
+         exclusion window) -> re-rank with the model's distance -> candidates under the threshold
+         -> verify each against its stored cloud (ICP) until one is accepted -> rate limit -> add the keyframe
 
-Time is message time: the exclusion window compares header stamps, never the wall clock, so a bag replayed
-faster than real time gives what the live node gave.
+Time is message time: the exclusion window and the loop rate compare header stamps, never the wall clock, so a
+bag replayed faster than real time gives what the live node gave.
 """
 
 from __future__ import annotations
@@ -12,66 +13,43 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from lpr_core.config import DetectorConfig
 from lpr_core.database import DatabaseSchema, KeyframeDatabase, open_database
 from lpr_core.errors import ConfigError
+from lpr_core.loops import LoopCandidate
 from lpr_core.models import DescriptorModel, load_model
+from lpr_core.queueing import PoseBuffer
 from lpr_core.scan import Scan
 
-# The loop_closures message (std_msgs/Float64MultiArray): data[i] is LOOP_FIELDS[i]; the first two as LIO-SAM reads them.
-LOOP_FIELDS = ("query_stamp", "match_stamp", "query_id", "match_id", "distance", "yaw_rad")
-
-
-@dataclass(frozen=True)
-class LoopCandidate:
-    """A reported loop closure: the query keyframe matched an older keyframe at this descriptor distance.
-    yaw_rad: the query's heading minus the match's, where the model gives it (Scan Context), else NaN."""
-
-    query_stamp_ns: int
-    match_stamp_ns: int
-    query_id: int
-    match_id: int
-    distance: float
-    yaw_rad: float = float("nan")
-
-    @property
-    def query_stamp(self) -> float:
-        return self.query_stamp_ns * 1e-9
-
-    @property
-    def match_stamp(self) -> float:
-        return self.match_stamp_ns * 1e-9
-
-    def to_data(self) -> list[float]:
-        """The values of the loop_closures message, in LOOP_FIELDS order."""
-        return [self.query_stamp, self.match_stamp, float(self.query_id), float(self.match_id), self.distance, self.yaw_rad]
-
-    @classmethod
-    def from_data(cls, data: list[float] | tuple[float, ...]) -> LoopCandidate:
-        """A candidate from a loop_closures message (stamps as float seconds: exact to a fraction of a microsecond)."""
-        if len(data) < 5:
-            raise ValueError(f"a loop_closures message has at least 5 values ({', '.join(LOOP_FIELDS[:5])}), got {len(data)}")
-        yaw = float(data[5]) if len(data) > 5 else float("nan")
-        return cls(round(data[0] * 1e9), round(data[1] * 1e9), int(data[2]), int(data[3]), float(data[4]), yaw)
+Warn = Callable[[str], None]
 
 
 @dataclass
 class ScanResult:
-    """What one scan produced. keyframe_id is None when the policy skipped the scan or it was rejected."""
+    """What one scan produced. keyframe_id is None when the policy skipped the scan or it was rejected.
+    candidates: every candidate the descriptor stage found and verification judged (accepted or not);
+    loops: the accepted ones that are published."""
 
     keyframe_id: int | None = None
     candidates: list[LoopCandidate] = field(default_factory=list)
     rejected: str | None = None  # why the scan could not be used
+    skipped: str | None = None  # why the scan is not a keyframe (policy, not novel)
+    new_session: str | None = None  # the clock jumped back: why a new session started
+    pose: np.ndarray | None = None  # the LiDAR's odometry pose at the stamp, if known
     seconds: dict[str, float] = field(default_factory=dict)  # per stage
+
+    @property
+    def loops(self) -> list[LoopCandidate]:
+        return [c for c in self.candidates if c.accepted]
 
 
 class KeyframePolicy:
-    """Every n-th scan is a keyframe; once odometry poses arrive (and keyframe_distance_m > 0), a scan is a
-    keyframe when the sensor moved keyframe_distance_m or turned keyframe_rotation_deg since the last one."""
+    """Without odometry every n-th scan is a keyframe; with odometry (keyframe_distance_m > 0) a scan is one
+    when the LiDAR moved keyframe_distance_m or turned keyframe_rotation_deg since the last keyframe."""
 
     def __init__(self, config: DetectorConfig) -> None:
         self.every_n = config.keyframe_every_n
@@ -112,18 +90,22 @@ def distance_threshold(config: DetectorConfig, model: DescriptorModel) -> float:
 
 
 class LoopClosureDetector:
-    """Keyframe database + model + preprocessing, configured by one DetectorConfig."""
+    """Keyframe database + model + preprocessing + verification, configured by one DetectorConfig."""
 
     def __init__(self, config: DetectorConfig, database: KeyframeDatabase | None = None,
-                 model: DescriptorModel | None = None, warn: Callable[[str], None] = _stderr) -> None:
+                 model: DescriptorModel | None = None, warn: Warn = _stderr) -> None:
         self.config = config
         self.model: DescriptorModel = load_model(config, warn) if model is None else model
         self.threshold = distance_threshold(config, self.model)
         self.policy = KeyframePolicy(config)
+        self.verification = config.verification_config() if config.verification == "icp" else None
+        self._last_descriptor: np.ndarray | None = None
+        self._last_loop_stamp_ns: int | None = None
+        self._last_stamp_ns: int | None = None
         self.use_database(database if database is not None else KeyframeDatabase(self.schema(), index=config.database_index))
 
     @classmethod
-    def open(cls, config: DetectorConfig, warn: Callable[[str], None] = _stderr) -> tuple[LoopClosureDetector, str | None]:
+    def open(cls, config: DetectorConfig, warn: Warn = _stderr) -> tuple[LoopClosureDetector, str | None]:
         """A detector with the database at config.database_path loaded (empty when the file does not exist).
         A corrupt file is moved aside and the detector starts empty: the returned note says so. A database of
         another model or preprocessing raises DatabaseError rather than being discarded."""
@@ -137,8 +119,9 @@ class LoopClosureDetector:
     def use_database(self, database: KeyframeDatabase) -> None:
         """Match against (and add to) this database; keyframe ids continue after its largest."""
         self.database = database
-        self._index_of_id = {database.keyframe(i).keyframe_id: i for i in range(len(database))}
+        self._index_of_id = {int(k): i for i, k in enumerate(database.keyframe_ids())}
         self.next_id = database.next_keyframe_id()
+        self._last_descriptor = None
 
     def schema(self) -> DatabaseSchema:
         """What a database must have been built with to be usable by this detector."""
@@ -155,11 +138,17 @@ class LoopClosureDetector:
         if target:
             self.database.save(target)
 
-    def process(self, scan: Scan, pose: np.ndarray | None = None) -> ScanResult:
-        """Run one scan through the pipeline. pose: the sensor's odometry pose at the scan stamp, if known."""
+    def process(self, scan: Scan, odometry: PoseBuffer | None = None) -> ScanResult:
+        """Run one scan through the pipeline. odometry: the LiDAR's odometry poses, if any (pose at the stamp for
+        the keyframe policy and the stored pose; the motion during the sweep for deskewing)."""
+        pose = odometry.pose_at(scan.stamp_ns) if odometry is not None else None
+        result = ScanResult(pose=pose)
+        if self._last_stamp_ns is not None and scan.stamp_ns < self._last_stamp_ns:
+            result.new_session = self.start_new_session(scan.stamp_ns)
+        self._last_stamp_ns = scan.stamp_ns
         if not self.policy.is_keyframe(pose):
-            return ScanResult()
-        result = ScanResult()
+            result.skipped = "keyframe policy"
+            return result
         if self.model.needs_camera and scan.camera is None:
             result.rejected = f"model {self.model.name} needs a camera image with the scan, and none arrived"
             return result
@@ -176,14 +165,84 @@ class LoopClosureDetector:
         key = self.model.key(descriptor[None])[0]
         t2 = time.perf_counter()
         result.seconds["describe"] = t2 - t1
+        if pose is None and self._not_novel(descriptor):
+            result.skipped = "not novel"
+            return result
         keyframe_id = self.next_id
         result.candidates = self.find_loops(descriptor, key, scan.stamp_ns, keyframe_id)
-        self._index_of_id[keyframe_id] = self.database.add(descriptor, scan.stamp_ns, keyframe_id, pose=pose, key=key)
-        result.seconds["query"] = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        result.seconds["query"] = t3 - t2
+        cloud = self.keyframe_cloud(scan, odometry) if self.verification is not None else None
+        if self._rate_limited(scan.stamp_ns):  # LIO-SAM takes one loop a second: no need to verify more
+            reason = f"loop rate above max_loop_rate_hz {self.config.max_loop_rate_hz:g}"
+            result.candidates = [replace(c, accepted=False, reason=reason) for c in result.candidates]
+        elif result.candidates and cloud is not None:
+            result.candidates = self.verify(result.candidates, cloud)
+        if any(c.accepted for c in result.candidates):
+            self._last_loop_stamp_ns = scan.stamp_ns
+        result.seconds["verify"] = time.perf_counter() - t3
+        self._index_of_id[keyframe_id] = self.database.add(descriptor, scan.stamp_ns, keyframe_id, pose=pose, key=key,
+                                                           cloud=cloud)
         self.next_id += 1
         self.policy.accepted(pose)
+        self._last_descriptor = descriptor
         result.keyframe_id = keyframe_id
         return result
+
+    def start_new_session(self, stamp_ns: int) -> str:
+        """The clock jumped back (a bag looped, sim time reset): what came before becomes an earlier session, so
+        the future is never matched against the past inside one session. Returns the warning to log."""
+        previous = self._last_stamp_ns
+        session = self.database.start_new_session()
+        self.policy = KeyframePolicy(self.config)
+        self._last_descriptor, self._last_loop_stamp_ns = None, None
+        return (f"the clock jumped back from {previous * 1e-9:.3f} s to {stamp_ns * 1e-9:.3f} s: "
+                f"starting session {session} (earlier keyframes stay matchable across sessions)")
+
+    def _not_novel(self, descriptor: np.ndarray) -> bool:
+        """Within novelty_threshold of the last keyframe's descriptor: a robot standing still adds no keyframe."""
+        if self.config.novelty_threshold <= 0 or self._last_descriptor is None:
+            return False
+        distance, _ = self.model.distance(descriptor, self._last_descriptor[None])
+        return bool(distance[0] < self.config.novelty_threshold)
+
+    def keyframe_cloud(self, scan: Scan, odometry: PoseBuffer | None) -> np.ndarray:
+        """The scan's points for verification: deskewed with the per-point time and the odometry when both exist,
+        cropped to the preprocessing range and voxel-downsampled."""
+        from lpr_core.preprocess import crop_mask
+        from lpr_core.verify import deskew, downsample_cloud
+
+        points = scan.points
+        motion = odometry.motion_during(scan.stamp_ns) if odometry is not None and scan.time is not None else None
+        if motion is not None:
+            points = deskew(points, scan.time, motion)
+        pre = self.config.preprocessing
+        points = points[crop_mask(points, pre.min_range_m, pre.max_range_m)]
+        return downsample_cloud(points, self.verification.voxel_size_m)
+
+    def verify(self, candidates: list[LoopCandidate], cloud: np.ndarray) -> list[LoopCandidate]:
+        """Verify candidates best first against their stored clouds; stop at the first accepted one."""
+        from lpr_core.verify import verify_candidate
+
+        judged = []
+        for candidate in candidates:
+            stored = self.database.cloud(self._index_of_id[candidate.match_id])
+            if stored is None:
+                judged.append(replace(candidate, accepted=False, reason="match keyframe has no stored cloud"))
+                continue
+            yaw = candidate.yaw_rad if np.isfinite(candidate.yaw_rad) else None
+            v = verify_candidate(cloud, stored, self.verification, yaw_hint=yaw)
+            judged.append(replace(candidate, fitness=v.fitness, inlier_rmse=v.inlier_rmse, T_match_query=v.T_match_query,
+                                  covariance=v.covariance, accepted=v.accepted, reason=v.reason))
+            if v.accepted:
+                break
+        return judged
+
+    def _rate_limited(self, stamp_ns: int) -> bool:
+        """Whether a loop at stamp_ns would exceed max_loop_rate_hz (message time) after the last accepted one."""
+        if self.config.max_loop_rate_hz <= 0 or self._last_loop_stamp_ns is None:
+            return False
+        return 0 <= stamp_ns - self._last_loop_stamp_ns < round(1e9 / self.config.max_loop_rate_hz)
 
     def pose_of(self, keyframe_id: int) -> np.ndarray | None:
         """The odometry pose stored with a keyframe, if it had one."""
@@ -191,20 +250,29 @@ class LoopClosureDetector:
         return None if index is None else self.database.keyframe(index).pose
 
     def find_loops(self, descriptor: np.ndarray, key: np.ndarray, stamp_ns: int, keyframe_id: int) -> list[LoopCandidate]:
-        """Candidates older than the exclusion window, re-ranked by the model's distance, under the threshold."""
+        """Candidates older than the exclusion window, re-ranked by the model's distance, under the threshold (at most
+        top_k, best first). At most one becomes the query's loop: the first verified one, or without verification
+        the best."""
         before_ns = stamp_ns - round(self.config.exclusion_window_s * 1e9)
         shortlist = self.model.shortlist_size(self.config.top_k)
-        matches = self.database.query(key, shortlist, before_stamp_ns=before_ns)
+        matches = self.database.query(key, shortlist, before_stamp_ns=before_ns, query_stamp_ns=stamp_ns)
         if not matches:
             return []
         stored = self.database.descriptors([m.index for m in matches])
         distances, yaws = self.model.distance(descriptor, stored)
         order = np.argsort(distances, kind="stable")
         candidates = []
+        session = self.database.session
         for i in order[: self.config.top_k]:
             if distances[i] >= self.threshold:
                 break
             m = matches[i]
             yaw = float(yaws[i]) if yaws is not None else float("nan")
-            candidates.append(LoopCandidate(stamp_ns, m.stamp_ns, keyframe_id, m.keyframe_id, float(distances[i]), yaw))
+            if self.verification is not None:
+                accepted, reason = False, "not verified"
+            else:  # descriptor only: the best candidate is the loop
+                accepted, reason = (True, "ok") if not candidates else (False, "a better candidate was accepted")
+            candidates.append(LoopCandidate(stamp_ns, m.stamp_ns, keyframe_id, m.keyframe_id, float(distances[i]), yaw,
+                                            query_session=session, match_session=self.database.keyframe(m.index).session,
+                                            accepted=accepted, reason=reason))
         return candidates

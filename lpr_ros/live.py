@@ -70,8 +70,8 @@ def run_node_to_exit(ros_args: list[str], timeout: float = 60.0) -> subprocess.C
 
 
 class RosClient:
-    """An rclpy node in the test process: publishes `points` (and `odom`), records `loop_closures` and
-    `/diagnostics`, spinning on a background thread."""
+    """An rclpy node in the test process: publishes `points` (and `odom`, `image`, `camera_info`), records
+    `loop_closures`, `loop_closure_edges` and `/diagnostics`, spinning on a background thread."""
 
     def __init__(self, points_topic: str = "points", node_name: str = "lpr_client") -> None:
         import rclpy
@@ -80,7 +80,7 @@ class RosClient:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import PointCloud2
+        from sensor_msgs.msg import CameraInfo, Image, PointCloud2
         from std_msgs.msg import Float64MultiArray
 
         self.context = Context()
@@ -89,10 +89,14 @@ class RosClient:
         reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.points_pub = self.node.create_publisher(PointCloud2, points_topic, reliable)
         self.odom_pub = self.node.create_publisher(Odometry, "odom", reliable)
+        self.image_pub = self.node.create_publisher(Image, "image", reliable)
+        self.camera_info_pub = self.node.create_publisher(CameraInfo, "camera_info", reliable)
         self.loops: list[Any] = []
+        self.edges: list[Any] = []
         self.diagnostics: list[Any] = []
         self._lock = threading.Lock()
         self.node.create_subscription(Float64MultiArray, "loop_closures", self._record(self.loops), reliable)
+        self.node.create_subscription(Float64MultiArray, "loop_closure_edges", self._record(self.edges), reliable)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._record(self.diagnostics), 10)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -132,8 +136,26 @@ class RosClient:
         return self.latest_diagnostics()
 
     def loop_rows(self) -> list[tuple[float, ...]]:
+        """The `loop_closures` messages' values (LIO-SAM's two)."""
         with self._lock:
             return [tuple(m.data) for m in self.loops]
+
+    def loop_edges(self) -> list[Any]:
+        """The `loop_closure_edges` messages, decoded (lpr_core.loops.LoopCandidate)."""
+        from msg_adapters.loops import loop_edge_from_message
+
+        with self._lock:
+            return [loop_edge_from_message(m) for m in self.edges]
+
+    def wait_for_loops(self, count: int, timeout: float = 10.0) -> list[Any]:
+        """The decoded edges once `count` arrived (or what arrived by the timeout)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if len(self.edges) >= count and len(self.loops) >= count:
+                    break
+            time.sleep(0.05)
+        return self.loop_edges()
 
     def close(self) -> None:
         self.executor.shutdown()

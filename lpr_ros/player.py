@@ -19,14 +19,19 @@ from lpr_ros.replay import open_bag
 
 
 def play_bag(node: Node, bag: str | Path, rate: float = 1.0, topics: list[str] | None = None,
-             on_message: Callable[[str, int], None] | None = None) -> int:
+             on_message: Callable[[str, int], None] | None = None, match_timeout_s: float = 5.0) -> int:
     """Publish the bag's messages (all topics, or `topics`) from `node`, paced by their recording times divided
-    by `rate` (0: as fast as possible). Returns how many messages were published."""
+    by `rate` (0: as fast as possible). Before the first message, wait up to match_timeout_s for every topic's
+    publisher to match a subscriber (DDS discovery of new publishers takes a moment: messages published before
+    it completes are lost). Returns how many messages were published."""
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     with open_bag(bag) as reader:
         connections = [c for c in reader.connections if topics is None or c.topic in topics]
         publishers = {c.topic: (node.create_publisher(message_class(c.msgtype), c.topic, reliable), message_class(c.msgtype))
                       for c in connections}
+        deadline = time.monotonic() + match_timeout_s
+        while time.monotonic() < deadline and not all(p.get_subscription_count() for p, _ in publishers.values()):
+            time.sleep(0.02)
         start_wall = time.monotonic()
         start_bag: int | None = None
         count = 0

@@ -8,9 +8,15 @@ import pytest
 from lpr_core.config import load_detector_config
 from lpr_core.detector import LoopClosureDetector
 from lpr_core.io.readers import read_kitti_bin, read_kitti_poses, read_pcd
+from lpr_core.queueing import PoseBuffer
 from lpr_core.scan import Scan
 
 SECOND = 1_000_000_000
+
+
+def config(**overrides):
+    """The default Scan Context configuration, every verified loop reported (scans here are 0.2 s apart)."""
+    return load_detector_config(overrides={"max_loop_rate_hz": 0.0, **overrides})
 
 
 def kitti_frames(real_data, sequence: str = "00") -> list[Scan]:
@@ -30,7 +36,7 @@ def drive_twice(scans: list[Scan], gap_s: float) -> list[Scan]:
 
 def test_a_revisit_matches_the_same_frames_of_the_first_lap(real_data):
     scans = kitti_frames(real_data)
-    detector = LoopClosureDetector(load_detector_config())
+    detector = LoopClosureDetector(config())
     found = []
     for scan in drive_twice(scans, gap_s=60.0):
         found += detector.process(scan).candidates
@@ -44,29 +50,33 @@ def test_a_revisit_matches_the_same_frames_of_the_first_lap(real_data):
 
 def test_nothing_inside_the_exclusion_window_is_matched(real_data):
     """Message stamps, not wall time: the second lap only 20 s later is within the 30 s window."""
-    detector = LoopClosureDetector(load_detector_config())
+    detector = LoopClosureDetector(config())
     found = [c for scan in drive_twice(kitti_frames(real_data), gap_s=20.0) for c in detector.process(scan).candidates]
     assert found == []
-    shorter = LoopClosureDetector(load_detector_config(overrides={"exclusion_window_s": 10.0}))
+    shorter = LoopClosureDetector(config(exclusion_window_s=10.0))
     found = [c for scan in drive_twice(kitti_frames(real_data), gap_s=20.0) for c in shorter.process(scan).candidates]
     assert len(found) == 5
 
 
-def test_a_turned_revisit_reports_the_yaw(real_data):
+def test_a_turned_revisit_reports_the_yaw_and_verification_the_relative_pose(real_data):
     scans = kitti_frames(real_data)
-    detector = LoopClosureDetector(load_detector_config())
+    detector = LoopClosureDetector(config(novelty_threshold=0.0))  # the same place twice in a row
     detector.process(Scan(scans[4].points, stamp_ns=0))
     yaw = np.radians(90.0)
     c, s = np.cos(-yaw), np.sin(-yaw)  # the sensor turned +90 deg: points turn -90 deg in its frame
     turned = scans[4].points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32).T
     result = detector.process(Scan(turned.astype(np.float32), stamp_ns=100 * SECOND))
-    assert len(result.candidates) == 1
-    assert np.degrees(result.candidates[0].yaw_rad) == pytest.approx(90.0, abs=1e-6)
+    assert len(result.candidates) == 1 and result.loops == result.candidates
+    loop = result.loops[0]
+    assert np.degrees(loop.yaw_rad) == pytest.approx(90.0, abs=1e-6)
+    # the query keyframe's LiDAR pose in the match's frame: turned +90 deg about z, not moved
+    assert np.degrees(np.arctan2(loop.T_match_query[1, 0], loop.T_match_query[0, 0])) == pytest.approx(90.0, abs=0.5)
+    assert np.linalg.norm(loop.T_match_query[:3, 3]) < 0.1
 
 
 def test_different_drives_never_close_a_loop(real_data):
     """KITTI 00, 02, 05, 06 and 08 are different places: played one after another, no candidate is reported."""
-    detector = LoopClosureDetector(load_detector_config(overrides={"exclusion_window_s": 0.0}))
+    detector = LoopClosureDetector(config(exclusion_window_s=0.0))
     stamp = 0
     reported = []
     for sequence in ("00", "02", "05", "06", "08"):
@@ -81,7 +91,7 @@ def test_different_drives_never_close_a_loop(real_data):
 def test_mulran_keyframes_without_revisits_give_no_loop_closures(real_data):
     root = real_data / "mulran_kaist03"
     stamps = np.loadtxt(root / "times.txt")[:21]
-    detector = LoopClosureDetector(load_detector_config())
+    detector = LoopClosureDetector(config())
     found = []
     for i, path in enumerate(sorted((root / "Scans").glob("*.pcd"))):
         scan = read_pcd(path)
@@ -96,7 +106,7 @@ def test_kitti_ground_truth_agrees_with_a_short_window_match(real_data):
     poses = read_kitti_poses(real_data / "kitti_odometry/sequences/00/poses.txt")
     files = sorted((real_data / "kitti_odometry/sequences/00/velodyne").glob("00000[0-8].bin"))
     frame_of = {}
-    detector = LoopClosureDetector(load_detector_config(overrides={"exclusion_window_s": 0.5, "distance_threshold": 0.2}))
+    detector = LoopClosureDetector(config(exclusion_window_s=0.5, distance_threshold=0.2))
     found = []
     for path in files:
         index = int(path.stem)
@@ -111,7 +121,7 @@ def test_kitti_ground_truth_agrees_with_a_short_window_match(real_data):
 
 
 def test_empty_and_invalid_scans_are_rejected_with_the_reason():
-    detector = LoopClosureDetector(load_detector_config())
+    detector = LoopClosureDetector(config())
     result = detector.process(Scan(np.zeros((0, 3), np.float32), stamp_ns=1, dropped_invalid=500))
     assert result.keyframe_id is None and "0 valid points" in result.rejected
     assert len(detector.database) == 0
@@ -119,31 +129,37 @@ def test_empty_and_invalid_scans_are_rejected_with_the_reason():
 
 def test_keyframe_policy_every_nth_scan_and_by_odometry_distance(real_data):
     scan = kitti_frames(real_data)[0]
-    every_third = LoopClosureDetector(load_detector_config(overrides={"keyframe_every_n": 3}))
+    every_third = LoopClosureDetector(config(keyframe_every_n=3, novelty_threshold=0.0))
     ids = [every_third.process(Scan(scan.points, stamp_ns=i)).keyframe_id for i in range(7)]
     assert ids == [0, None, None, 1, None, None, 2]
 
-    by_distance = LoopClosureDetector(load_detector_config(overrides={"keyframe_distance_m": 2.0}))
+    by_distance = LoopClosureDetector(config(keyframe_distance_m=2.0))
+    odometry = PoseBuffer()
     ids = []
     for i, x in enumerate([0.0, 0.5, 1.0, 2.1, 2.5, 4.0, 4.2]):
         pose = np.eye(4)
         pose[0, 3] = x
-        ids.append(by_distance.process(Scan(scan.points, stamp_ns=i), pose).keyframe_id)
+        odometry.add(i * SECOND, pose)
+        ids.append(by_distance.process(Scan(scan.points, stamp_ns=i * SECOND), odometry).keyframe_id)
     assert ids == [0, None, None, 1, None, None, 2]
     stored = by_distance.pose_of(1)
     assert stored is not None and stored[0, 3] == pytest.approx(2.1)
 
 
-def test_saved_database_lets_a_second_session_match_at_once(real_data, tmp_path):
+def test_saved_database_lets_a_later_session_match_at_once(real_data, tmp_path):
     scans = kitti_frames(real_data)
-    path = tmp_path / "keyframes.npz"
-    config = load_detector_config(overrides={"database_path": str(path)})
-    first, note = LoopClosureDetector.open(config)
+    path = tmp_path / "keyframes.lprdb"
+    settings = config(database_path=str(path))
+    first, note = LoopClosureDetector.open(settings)
     assert note is None and len(first.database) == 0
     for i, scan in enumerate(scans):
         first.process(Scan(scan.points, stamp_ns=i * SECOND))
     first.save()
-    # the second session replays the same stamps: earlier sessions are always eligible
-    second, _ = LoopClosureDetector.open(config)
-    result = second.process(Scan(scans[2].points, stamp_ns=2 * SECOND))
-    assert [(c.query_id, c.match_id) for c in result.candidates] == [(len(scans), 2)]
+    # restarted a second after the save: the first session's last keyframes are inside the window, no loop
+    restarted, _ = LoopClosureDetector.open(settings)
+    assert restarted.process(Scan(scans[-1].points, stamp_ns=len(scans) * SECOND)).candidates == []
+    # a later session (a new recording) matches the first session's keyframes at once
+    second, _ = LoopClosureDetector.open(settings)
+    result = second.process(Scan(scans[2].points, stamp_ns=1000 * SECOND))
+    assert [(c.query_id, c.match_id) for c in result.loops] == [(len(scans), 2)]
+    assert result.loops[0].match_session < result.loops[0].query_session

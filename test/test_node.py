@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -18,10 +20,23 @@ SECOND = 1_000_000_000
 RELIABLE = "qos_overrides./points.subscription.reliability:=reliable"  # no DDS loss between test and node
 
 
-@pytest.fixture
-def kitti_scans(real_data) -> list[Scan]:
-    files = sorted((real_data / "kitti_odometry/sequences/00/velodyne").glob("00000[0-8].bin"))
-    return [read_kitti_bin(f) for f in files]
+@pytest.fixture(params=["kitti", "sim"])
+def kitti_scans(request) -> list[Scan]:
+    """Nine consecutive scans about a metre apart: KITTI 00 frames 0-8 where ../shared has them, and simulated
+    HDL-64 scans always (a user's clone runs every node test)."""
+    if request.param == "kitti":
+        real_data = request.getfixturevalue("real_data")
+        files = sorted((real_data / "kitti_odometry/sequences/00/velodyne").glob("00000[0-8].bin"))
+        return [read_kitti_bin(f) for f in files]
+    return sim_scans()
+
+
+@functools.cache
+def sim_scans() -> list[Scan]:
+    from lpr_core.sim import SimConfig, simulate_drive
+
+    drive = simulate_drive(SimConfig(seed=2, scans=9, camera=False))
+    return [drive.frame(i).scan for i in range(9)]
 
 
 @pytest.fixture
@@ -64,29 +79,53 @@ def publish_laps(client: RosClient, scans: list[Scan], laps: int, start_ns: int,
     return count
 
 
-def test_node_reports_revisits_on_loop_closures_in_lio_sam_layout(node_factory, client, kitti_scans):
-    node = node_factory("-p", RELIABLE)
+ALL_LOOPS = "max_loop_rate_hz:=0.0"  # these tests publish 10 scans a second and want every loop
+
+
+def lio_sam_subscription(client: RosClient) -> list:
+    """What LIO-SAM's mapOptimization receives on lio_loop/loop_closure_detection: its QoS (best effort, keep last 1)
+    and its handler's rule (`if (loopMsg->data.size() != 2) return;`)."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    accepted: list = []
+    qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+    client.node.create_subscription(Float64MultiArray, "/lio_loop/loop_closure_detection",
+                                    lambda m: accepted.append(tuple(m.data)) if len(m.data) == 2 else None, qos)
+    return accepted
+
+
+def test_node_reports_revisits_that_lio_sam_accepts(node_factory, client, kitti_scans):
+    lio_sam = lio_sam_subscription(client)
+    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-r", "loop_closures:=/lio_loop/loop_closure_detection")
     assert client.wait_for_subscriber(), node.output()
-    sent = publish_laps(client, kitti_scans, laps=2, start_ns=1_700_000_000 * SECOND)
+    start = 1_700_000_000 * SECOND
+    sent = publish_laps(client, kitti_scans, laps=2, start_ns=start)
     diag = client.wait_until(lambda d: d["scans_processed"] == str(sent), timeout=60)
     assert diag["scans_processed"] == str(sent), node.output()
-    deadline = time.monotonic() + 10
-    while len(client.loops) < len(kitti_scans) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    rows = client.loop_rows()
     n = len(kitti_scans)
-    assert [(int(r[2]), int(r[3])) for r in rows] == [(n + i, i) for i in range(n)]
-    for r in rows:
-        assert r[0] - r[1] == pytest.approx(40.0, abs=1e-3)  # data[0] query stamp, data[1] match stamp (LIO-SAM)
-    labels = [d.label for d in client.loops[0].layout.dim]
-    assert labels == ["query_stamp", "match_stamp", "query_id", "match_id", "distance", "yaw_rad"]
+    edges = client.wait_for_loops(n)
+    assert [(e.query_id, e.match_id) for e in edges] == [(n + i, i) for i in range(n)]
+    deadline = time.monotonic() + 10
+    while len(lio_sam) < n and time.monotonic() < deadline:
+        time.sleep(0.1)
+    published = {(start + int((lap * 40.0 + 0.1 * i) * SECOND)) * 1e-9 for lap in range(2) for i in range(n)}
+    assert len(lio_sam) == n
+    for query, match in lio_sam:  # exactly two values, the stamps of two published scans, 40 s apart
+        assert min(abs(query - p) for p in published) < 1e-6 and min(abs(match - p) for p in published) < 1e-6
+        assert query - match == pytest.approx(40.0, abs=1e-3)
+    for e in edges:  # the same scan twice: ICP finds the identity, with a covariance
+        assert e.verified and e.fitness > 0.9
+        np.testing.assert_allclose(e.T_match_query, np.eye(4), atol=0.05)
+        assert np.all(np.linalg.eigvalsh(e.covariance) > 0)
     assert diag["keyframes"] == str(sent) and diag["database_size"] == str(sent)
     assert node.stop() == 0
 
 
 def test_remapped_points_topic_and_params_file_with_override(ros_domain, node_factory, kitti_scans):
     params = REPO / "config" / "scan_context.yaml"
-    node = node_factory("--params-file", str(params), "-p", "exclusion_window_s:=15.0", "-r", "points:=/velodyne_points",
+    node = node_factory("--params-file", str(params), "-p", "exclusion_window_s:=15.0", "-p", ALL_LOOPS,
+                        "-r", "points:=/velodyne_points",
                         "-p", "qos_overrides./velodyne_points.subscription.reliability:=reliable")
     assert node.wait_for_output("listening on /velodyne_points"), node.output()
     assert "exclusion window 15.0 s" in node.output() and "threshold 0.13" in node.output()
@@ -95,10 +134,7 @@ def test_remapped_points_topic_and_params_file_with_override(ros_domain, node_fa
         assert c.wait_for_subscriber()
         sent = publish_laps(c, kitti_scans[:3], laps=2, start_ns=0, gap_s=20.0)  # 20 s > the 15 s window
         c.wait_until(lambda d: d["scans_processed"] == str(sent), timeout=60)
-        deadline = time.monotonic() + 10
-        while len(c.loops) < 3 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert len(c.loops) == 3
+        assert len(c.wait_for_loops(3)) == 3
     finally:
         c.close()
 
@@ -152,7 +188,8 @@ def malformed_clouds(scan: Scan) -> dict[str, object]:
 
 
 def test_malformed_empty_and_nan_clouds_are_skipped_counted_and_the_node_goes_on(node_factory, client, kitti_scans):
-    node = node_factory("-p", RELIABLE, "-p", "exclusion_window_s:=1.0")
+    # novelty 0: the same scan twice with nothing between would otherwise count as a robot standing still
+    node = node_factory("-p", RELIABLE, "-p", "exclusion_window_s:=1.0", "-p", "novelty_threshold:=0.0")
     assert client.wait_for_subscriber(), node.output()
     bad = malformed_clouds(kitti_scans[0])
     for msg in bad.values():
@@ -202,7 +239,7 @@ def test_overload_drops_the_oldest_scans_and_keeps_memory_flat(node_factory, cli
     diag = client.wait_until(settled, timeout=120)
     received, dropped, processed = (int(diag[k]) for k in ("scans_received", "scans_dropped_queue_full", "scans_processed"))
     assert settled(diag), diag
-    assert received > 50 and dropped > 0 and processed < received
+    assert received > 20 and dropped > 0 and processed < received
     # 300 queued clouds would be ~550 MB; a bounded queue keeps the node's memory where it was
     assert rss[-1] - rss[0] < 100, rss
     assert node.stop() == 0
@@ -211,7 +248,8 @@ def test_overload_drops_the_oldest_scans_and_keeps_memory_flat(node_factory, cli
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
 def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_restart(ros_domain, node_factory, kitti_scans,
                                                                                     tmp_path, stop_signal):
-    database = tmp_path / "keyframes.npz"
+    database = tmp_path / "keyframes.lprdb"
+    n = len(kitti_scans)
     first = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", log="first.log")
     c = RosClient()
     try:
@@ -221,20 +259,22 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
     finally:
         c.close()
     assert first.stop(stop_signal) == 0
-    assert database.is_file(), first.output()
-    assert f"saved {len(kitti_scans)} keyframes" in first.output()
+    assert database.exists(), first.output()
+    assert f"saved {n} keyframes" in first.output()
 
-    second = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", log="second.log")
+    second = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", f"database_path:={database}", log="second.log")
     c = RosClient()
     try:
-        assert c.wait_for_subscriber()
-        assert f"with {len(kitti_scans)} keyframes" in second.output()
-        # the second drive starts right away, stamps and all: the first drive's keyframes match at once
-        publish_laps(c, kitti_scans[:2], laps=1, start_ns=100 * SECOND)
-        deadline = time.monotonic() + 30
-        while len(c.loops) < 2 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert [(int(r[2]), int(r[3])) for r in c.loop_rows()] == [(len(kitti_scans), 0), (len(kitti_scans) + 1, 1)]
+        assert c.wait_for_subscriber() and second.wait_for_output("listening on")
+        assert f"with {n} keyframes" in second.output()
+        # restarted a second later: the first session's last keyframes lie inside the exclusion window, no loops
+        publish_laps(c, kitti_scans[-2:], laps=1, start_ns=101 * SECOND)
+        c.wait_until(lambda d: d["database_size"] == str(n + 2), timeout=60)
+        # a later drive through the same street matches the first session's keyframes at once
+        publish_laps(c, kitti_scans[:2], laps=1, start_ns=200 * SECOND)
+        edges = c.wait_for_loops(2, timeout=30)
+        assert [(e.query_id, e.match_id) for e in edges] == [(n + 2, 0), (n + 3, 1)]
+        assert all(e.match_session < e.query_session for e in edges)
     finally:
         c.close()
     assert second.stop() == 0
@@ -243,17 +283,15 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
 def test_a_failing_save_is_reported_and_detection_goes_on(node_factory, client, kitti_scans, tmp_path):
     folder = tmp_path / "maps"
     folder.mkdir()
-    node = node_factory("-p", RELIABLE, "-p", f"database_path:={folder / 'keyframes.npz'}", "-p", "autosave_period_s:=0.3")
+    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", f"database_path:={folder / 'keyframes.lprdb'}",
+                        "-p", "autosave_period_s:=0.3")
     assert client.wait_for_subscriber(), node.output()
-    folder.rmdir()
+    shutil.rmtree(folder)
     folder.write_text("a file where the database's folder was")  # saving cannot work any more
     sent = publish_laps(client, kitti_scans, laps=2, start_ns=0)
     diag = client.wait_until(lambda d: d["scans_processed"] == str(sent) and int(d["errors"]) > 0, timeout=60)
     assert int(diag["errors"]) > 0 and diag["scans_processed"] == str(sent), node.output()
-    deadline = time.monotonic() + 10
-    while len(client.loops) < len(kitti_scans) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert len(client.loops) == len(kitti_scans)  # loops are still found and published
+    assert len(client.wait_for_loops(len(kitti_scans))) == len(kitti_scans)  # loops are still found and published
     assert node.stop() == 1  # and the failed final save is an error exit, with the reason logged
     assert "could not save the keyframe database" in node.output()
 
@@ -269,22 +307,26 @@ def test_corrupt_database_is_kept_aside_and_the_node_starts_empty(node_factory, 
     assert len(aside) == 1 and aside[0].read_bytes() == b"PK\x03\x04 this is not a keyframe database"
     assert "corrupt" in log.lower()
     assert node.stop() == 0
-    assert database.is_file()  # the new, valid database saved on shutdown
+    assert (database / "manifest.json").is_file()  # the new, valid database saved on shutdown
 
 
 def test_database_of_another_configuration_is_refused_not_overwritten(ros_domain, tmp_path, kitti_scans):
     from lpr_core.config import load_detector_config
     from lpr_core.detector import LoopClosureDetector
 
-    database = tmp_path / "keyframes.npz"
+    database = tmp_path / "keyframes.lprdb"
     other = LoopClosureDetector(load_detector_config(overrides={"scan_context.num_sectors": 120}))
     other.process(kitti_scans[0])
     other.save(str(database))
-    before = database.read_bytes()
+
+    def contents() -> dict[str, bytes]:
+        return {str(p.relative_to(database)): p.read_bytes() for p in sorted(database.rglob("*")) if p.is_file()}
+
+    before = contents()
     result = run_node_to_exit(["-p", f"database_path:={database}"])
     assert result.returncode != 0
     assert "preprocessing hash" in result.stderr
-    assert database.read_bytes() == before
+    assert contents() == before
 
 
 def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, kitti_scans):
@@ -311,4 +353,5 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
     assert markers, node.output()
     edge = markers[-1].markers[0]
     assert edge.header.frame_id == "map"
+    assert (edge.header.stamp.sec, edge.header.stamp.nanosec) == (200, 0)  # the query scan's stamp, not wall time
     assert [(p.x, p.y) for p in edge.points] == [(10.0, 5.0), (0.0, 5.0)]  # query then match

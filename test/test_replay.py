@@ -19,6 +19,7 @@ from lpr_ros.replay import CSV_HEADER, read_candidates_csv
 
 LPR = [str(Path(sys.executable).parent / "lpr")]
 WINDOW = f"exclusion_window_s={SIM_PROTOCOL.exclusion_window_s}"  # the simulated drive lasts 26 s
+ALL_LOOPS = "max_loop_rate_hz=0"  # every verified loop, not LIO-SAM's one a second
 
 
 def lpr(*args: str) -> subprocess.CompletedProcess:
@@ -29,7 +30,7 @@ def lpr(*args: str) -> subprocess.CompletedProcess:
 def drive_dir(tmp_path_factory) -> Path:
     """A simulated VLP-16 drive around a block and back to its start: bag (sqlite3) + poses.tum."""
     out = tmp_path_factory.mktemp("drive")
-    drive = simulate_drive(SimConfig(seed=1, scans=260, sensor="vlp16", camera=False))
+    drive = simulate_drive(SimConfig(seed=1, scans=260, sensor="vlp16", camera=False, trajectory="loop"))
     assert drive.revisits().sum() > 40
     write_drive_bag(drive, out / "bag", storage="sqlite3")
     write_tum(out / "poses.tum", drive.stamps_ns, drive.gt_poses)
@@ -44,13 +45,13 @@ def scores_of(rows, drive_dir: Path, keyframe_stamps_ns: np.ndarray):
 
 def test_replay_reports_the_drives_revisits_with_high_precision(drive_dir, tmp_path):
     out = tmp_path / "loops.csv"
-    result = lpr("replay", str(drive_dir / "bag"), "-p", WINDOW, "--out", str(out),
-                 "--ground-truth", str(drive_dir / "poses.tum"), "--no-progress")
+    result = lpr("replay", str(drive_dir / "bag"), "-p", WINDOW, "-p", ALL_LOOPS, "-p", "keyframe_distance_m=0",
+                 "--out", str(out), "--ground-truth", str(drive_dir / "poses.tum"), "--no-progress")
     assert result.returncode == 0, result.stderr
     assert "260 scans, 260 keyframes" in result.stdout and "malformed messages skipped: 0" in result.stdout
     assert "scans/s" in result.stdout and "precision" in result.stdout
     assert out.read_text().splitlines()[0] == CSV_HEADER
-    rows = read_candidates_csv(out)
+    rows = read_candidates_csv(out, accepted_only=True)
     stamps, _ = read_tum(drive_dir / "poses.tum")
     scores = scores_of(rows, drive_dir, stamps)
     assert scores.false_positives == 0 and scores.true_positives >= 20, scores.text()
@@ -65,29 +66,32 @@ def test_the_live_node_reports_what_replay_reports(drive_dir, ros_domain, tmp_pa
 
     replayed = lpr("replay", str(drive_dir / "bag"), "-p", WINDOW, "--out", str(tmp_path / "replay.csv"), "--no-progress")
     assert replayed.returncode == 0, replayed.stderr
-    node = NodeProcess(["-p", "exclusion_window_s:=10.0", "-p", "qos_overrides./points.subscription.reliability:=reliable"],
-                       tmp_path / "node.log")
+    node = NodeProcess(["-p", "exclusion_window_s:=10.0", "-p", "qos_overrides./points.subscription.reliability:=reliable",
+                        "-p", "qos_overrides./odom.subscription.reliability:=reliable",
+                        "-p", "queue_size:=300"], tmp_path / "node.log")  # equality, not speed: no scan is dropped
     client = RosClient()
     try:
         assert client.wait_for_subscriber(), node.output()
         play_bag(client.node, drive_dir / "bag", rate=2.0, topics=["/points", "/odom"])
-        diag = client.wait_until(lambda d: d["scans_processed"] == "260", timeout=60)
+        diag = client.wait_until(lambda d: d["scans_processed"] == "260", timeout=180)
         assert diag["scans_dropped_queue_full"] == "0", diag
         time.sleep(0.5)
-        live = client.loop_rows()
+        edges = client.loop_edges()
+        assert len(client.loop_rows()) == len(edges) and all(len(r) == 2 for r in client.loop_rows())
     finally:
         client.close()
         assert node.stop() == 0
-    replay = read_candidates_csv(tmp_path / "replay.csv")
+    live = [(e.query_stamp, e.match_stamp, e.query_id, e.match_id, e.distance) for e in edges]
+    replay = read_candidates_csv(tmp_path / "replay.csv", accepted_only=True)
     assert len(live) == len(replay) > 0
-    np.testing.assert_allclose(np.array([r[:5] for r in live]), np.array(replay), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.array(live), np.array(replay), rtol=0, atol=1e-6)
     stamps, _ = read_tum(drive_dir / "poses.tum")
     live_scores = scores_of(live, drive_dir, stamps)  # what the node published, against the ground truth
     assert live_scores.false_positives == 0 and live_scores.true_positives == len(live), live_scores.text()
 
 
 def test_an_mcap_bag_gives_the_same_candidates(drive_dir, tmp_path):
-    drive = simulate_drive(SimConfig(seed=1, scans=260, sensor="vlp16", camera=False))
+    drive = simulate_drive(SimConfig(seed=1, scans=260, sensor="vlp16", camera=False, trajectory="loop"))
     write_drive_bag(drive, tmp_path / "bag_mcap", storage="mcap")
     assert any(p.suffix == ".mcap" for p in (tmp_path / "bag_mcap").iterdir())
     for name, bag in (("sqlite3", drive_dir / "bag"), ("mcap", tmp_path / "bag_mcap")):
@@ -138,11 +142,11 @@ def test_malformed_messages_in_a_bag_are_skipped_with_their_reasons(real_data, t
     messages += [("/velodyne_points", m) for m in clouds[5:]]
     write_bag(tmp_path / "bag", messages)
     out = tmp_path / "loops.csv"
-    result = lpr("replay", str(tmp_path / "bag"), "--out", str(out), "--no-progress")
+    result = lpr("replay", str(tmp_path / "bag"), "-p", ALL_LOOPS, "--out", str(out), "--no-progress")
     assert result.returncode == 0, result.stderr
     assert "13 scans, 10 keyframes" in result.stdout and "malformed messages skipped: 3" in result.stdout
     assert "fewer than" in result.stdout and "no x/y/z field" in result.stdout and "undecodable CDR" in result.stdout
-    rows = read_candidates_csv(out)
+    rows = read_candidates_csv(out, accepted_only=True)
     assert [(r[2], r[3]) for r in rows] == [(5 + i, i) for i in range(5)]  # the second lap matches the first
 
 

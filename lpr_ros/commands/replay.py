@@ -33,19 +33,21 @@ def run(args: argparse.Namespace) -> int:
     print(summary.text())
     if args.out:
         write_candidates_csv(args.out, summary.candidates)
-        print(f"wrote {len(summary.candidates)} candidates to {args.out}")
+        print(f"wrote {len(summary.candidates)} judged candidates ({len(summary.loops)} accepted) to {args.out}")
     if args.ground_truth:
-        print(ground_truth_scores(args.ground_truth, summary).text())
+        print(ground_truth_scores(args.ground_truth, summary, config.exclusion_window_s).text())
     return 0
 
 
-def ground_truth_scores(path: str, summary: ReplaySummary) -> LoopScores:
-    """Precision and recall of a replay's candidates against a TUM ground-truth trajectory."""
+def ground_truth_scores(path: str, summary: ReplaySummary, exclusion_window_s: float) -> LoopScores:
+    """Precision and recall of a replay's accepted loops against a TUM ground-truth trajectory, with revisits
+    counted under the run's own exclusion window."""
     import numpy as np
 
-    from lpr_core.evaluation import score_candidates
+    from lpr_core.evaluation import LoopProtocol, score_candidates
     from lpr_core.geometry import read_tum
 
     stamps, poses = read_tum(path)
-    pairs = np.array([(c.query_stamp_ns, c.match_stamp_ns) for c in summary.candidates], dtype=np.int64)
-    return score_candidates(pairs, np.array(summary.keyframe_stamps_ns, dtype=np.int64), stamps, poses[:, :3, 3])
+    pairs = np.array([(c.query_stamp_ns, c.match_stamp_ns) for c in summary.loops], dtype=np.int64)
+    return score_candidates(pairs, np.array(summary.keyframe_stamps_ns, dtype=np.int64), stamps, poses[:, :3, 3],
+                            LoopProtocol(exclusion_window_s=exclusion_window_s))
