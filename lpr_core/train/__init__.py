@@ -1,0 +1,1 @@
+"""Training: TrainConfig (config/train/<model>.yaml), augmentation, the papers' losses, the trainer."""

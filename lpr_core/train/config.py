@@ -1,0 +1,87 @@
+"""TrainConfig: how a model is trained (config/train/<model>.yaml), separate from the node's params file.
+
+The model's architecture and preprocessing come from config/<model>.yaml (the node's), so a trained checkpoint
+always matches what the node builds. A training file is a flat YAML mapping of the TrainConfig fields, with
+`loss:`, `augment:` and `sim:` (simulator options for `sim:` data specs) as nested mappings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from lpr_core.errors import ConfigError
+from lpr_core.resources import config_dir
+from lpr_core.train.augment import AugmentConfig
+from lpr_core.train.losses import LOSSES, LossConfig
+from lpr_core.typed import from_values
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: str = "fgf_net"
+    data: tuple[str, ...] = ("sim:100", "sim:101", "sim:102", "sim:103")  # training specs (lpr_core.datasets)
+    validation: tuple[str, ...] = ("sim:900",)  # held out: never trained on
+    positive_m: float = 3.0  # loop-closure protocol: same place within 3-5 m ...
+    negative_m: float = 20.0  # ... different beyond 20 m (benchmark protocol: 10 m / 50 m)
+    min_positive_gap_s: float = 0.0  # positives at least this far apart in time (0: consecutive scans count)
+    max_positive_gap_s: float = 0.0  # pseudo-labelled (odometry) data: positives at most this far apart (0: any)
+    batch_size: int = 16
+    pairs_per_anchor: int = 1  # positives drawn per anchor into its batch
+    epochs: int = 8
+    steps_per_epoch: int = 0  # 0: every anchor once per epoch
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    time_budget_min: float = 60.0  # stop after this much wall time (the checkpoint of the last full epoch stays)
+    num_threads: int = 2
+    validation_window_s: float = 10.0  # loop-closure validation: matches older than this
+    multistage_chunk: int = 0  # > 0: embed without grad, then backprop in chunks of this many clouds (MinkLoc3Dv2)
+    loss: LossConfig = field(default_factory=LossConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    sim: dict[str, Any] = field(default_factory=dict)  # options of sim: specs (scans, camera, randomize, spacing)
+
+    def __post_init__(self) -> None:
+        if self.loss.name not in LOSSES:
+            raise ConfigError(f"loss.name must be one of {', '.join(LOSSES)}, not {self.loss.name!r}")
+        if self.batch_size < 2 or self.epochs < 1:
+            raise ConfigError(f"batch_size must be >= 2 and epochs >= 1 (got {self.batch_size}, {self.epochs})")
+        if not 0 < self.positive_m < self.negative_m:
+            raise ConfigError(f"need 0 < positive_m < negative_m (got {self.positive_m}, {self.negative_m})")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        values = dict(values)
+        loss = from_values(LossConfig, values.pop("loss", {}) or {}, "loss")
+        augment = AugmentConfig.from_dict(values.pop("augment", {}) or {})
+        sim = values.pop("sim", {}) or {}
+        return from_values(cls, values, "train", base=cls(loss=loss, augment=augment, sim=dict(sim)))
+
+    def data_options(self) -> dict[str, dict[str, Any]]:
+        """Per-source options for lpr_core.datasets.open_dataset."""
+        return {"sim": dict(self.sim)}
+
+
+def train_config_path(model: str) -> Path:
+    return config_dir() / "train" / f"{model}.yaml"
+
+
+def load_train_config(model: str, path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """config/train/<model>.yaml (or `path`), then overrides."""
+    source = Path(path) if path else train_config_path(model)
+    try:
+        values = yaml.safe_load(source.read_text()) or {}
+    except FileNotFoundError as exc:
+        raise ConfigError(f"no training config {source}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"training config {source} is not valid YAML: {exc}") from exc
+    if not isinstance(values, dict):
+        raise ConfigError(f"training config {source} must be a mapping of TrainConfig fields")
+    values = {**values, **(overrides or {})}
+    values.setdefault("model", model)
+    if values["model"] != model:
+        raise ConfigError(f"training config {source} is for model {values['model']!r}, not {model!r}")
+    return TrainConfig.from_dict(values)

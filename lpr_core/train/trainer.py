@@ -1,0 +1,269 @@
+"""The trainer: in-batch mining over pose-labelled sequences, the paper's loss, resumable checkpoints.
+
+    result = train(TrainConfig(...), out_dir)     # OUT/<model>.pt (+ .json sidecar), OUT/state.pt, OUT/log.csv, OUT/curves.png
+
+Every epoch ends with a checkpoint and a validation on the held-out sequences (loop-closure recall@1, F1max and
+the threshold reaching it, which becomes the checkpoint's calibrated `distance_threshold`). A run that is stopped
+(Ctrl-C, the time budget, a crash) resumes from OUT/state.pt at its next start with the same command. Inputs go
+through the model's own prepare() and to_tensors(), exactly as at inference; prepared samples are cached on disk.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from lpr_core.config import load_detector_config
+from lpr_core.datasets.base import PlaceSequence, open_datasets
+from lpr_core.datasets.cache import PreparedCache, default_cache_root
+from lpr_core.datasets.mining import PlaceIndex
+from lpr_core.eval.metrics import loop_closure_pr
+from lpr_core.files import atomic_write, atomic_write_text
+from lpr_core.models import load_model
+from lpr_core.models.torch_model import TorchDescriptorModel
+from lpr_core.train.augment import augment
+from lpr_core.train.config import TrainConfig
+from lpr_core.train.losses import compute_loss
+
+LOG_FIELDS = ("epoch", "step", "seconds", "train_loss", "active", "pos_d", "neg_d", "val_recall_at_1", "val_f1_max",
+              "val_threshold")
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path
+    epochs_done: int
+    steps: int
+    wall_s: float
+    validation: dict[str, float] = field(default_factory=dict)
+
+
+def build_model(config: TrainConfig, params_file: str | None = None) -> TorchDescriptorModel:
+    """The untrained network exactly as the node builds it (config/<model>.yaml, or a params file)."""
+    detector = load_detector_config(params_file, config.model, {"checkpoint": "none", "distance_threshold": 1.0})
+    model = load_model(detector, warn=lambda text: None)
+    if not isinstance(model, TorchDescriptorModel):
+        raise ValueError(f"model {config.model} is training-free")
+    return model
+
+
+def describe_sequence(model: TorchDescriptorModel, cache: PreparedCache, sequence: PlaceSequence, batch: int = 16) -> np.ndarray:
+    """Descriptors (N x D) of every scan of a sequence, in eval mode, through the cache."""
+    was_training = model.network.training
+    model.network.eval()
+    rows = []
+    with torch.inference_mode():
+        for start in range(0, len(sequence), batch):
+            prepared = [cache.get(sequence, i) for i in range(start, min(start + batch, len(sequence)))]
+            rows.append(model.embed(model.to_tensors(prepared)).float().cpu().numpy())
+    model.network.train(was_training)
+    return np.concatenate(rows) if rows else np.zeros((0, model.descriptor_dim), np.float32)
+
+
+def validate(model: TorchDescriptorModel, cache: PreparedCache, sequences: list[PlaceSequence],
+             config: TrainConfig) -> dict[str, float]:
+    """Loop-closure figures on the held-out sequences (mean over them): recall@1 of revisits, F1max, threshold."""
+    figures = []
+    for seq in sequences:
+        d = describe_sequence(model, cache, seq)
+        r = loop_closure_pr(d, seq.positions, seq.stamps_ns, config.validation_window_s, config.positive_m, config.negative_m)
+        if r.revisits:
+            figures.append((r.recall_at_1, r.f1_max, r.threshold_at_f1_max))
+    if not figures:
+        return {"val_recall_at_1": float("nan"), "val_f1_max": float("nan"), "val_threshold": float("nan")}
+    a = np.array(figures, dtype=np.float64)
+    return {"val_recall_at_1": float(a[:, 0].mean()), "val_f1_max": float(a[:, 1].mean()),
+            "val_threshold": float(np.nanmean(a[:, 2]))}
+
+
+def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None = None, device: str = "cpu",
+          command: str = "", progress: bool = True, cache_root: Path | None = None) -> TrainResult:
+    """Train (or resume) config.model into out_dir; returns where the checkpoint is and what it reached."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(config.num_threads)
+    started = time.monotonic()
+    model = build_model(config, params_file)
+    if device != "cpu":
+        from lpr_core.models.torch_model import torch_device
+
+        model.torch_device = torch_device(device)
+        model.network.to(model.torch_device)
+    options = config.data_options()
+    train_seqs = open_datasets(list(config.data), options=options)
+    val_seqs = open_datasets(list(config.validation), options=options)
+    index = PlaceIndex(train_seqs, config.positive_m, config.negative_m, config.max_positive_gap_s, config.min_positive_gap_s)
+    cache = PreparedCache(cache_root or default_cache_root(), model)
+    _prepare_all(cache, train_seqs + val_seqs, progress)
+
+    optimiser = torch.optim.AdamW(model.network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    state_path = out / "state.pt"
+    epoch, step, elapsed_before = 0, 0, 0.0
+    if state_path.is_file():
+        state = torch.load(state_path, map_location=model.torch_device, weights_only=True)
+        model.network.load_state_dict(state["network"])
+        optimiser.load_state_dict(state["optimiser"])
+        epoch, step, elapsed_before = int(state["epoch"]), int(state["step"]), float(state["elapsed_s"])
+        print(f"resuming {config.model} from {state_path}: epoch {epoch}, step {step}", file=sys.stderr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(config.epochs, 1), last_epoch=epoch - 1) \
+        if epoch else torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(config.epochs, 1))
+    validation: dict[str, float] = _last_validation(out)
+    budget_s = config.time_budget_min * 60
+    while epoch < config.epochs:
+        rng = np.random.default_rng([config.seed, epoch])
+        batches = index.batches(config.batch_size, rng, config.pairs_per_anchor)
+        if config.steps_per_epoch:
+            batches = batches[: config.steps_per_epoch]
+        model.network.train()
+        bar = tqdm(batches, desc=f"{config.model} epoch {epoch + 1}/{config.epochs}", file=sys.stderr, disable=not progress,
+                   dynamic_ncols=True, unit="step")
+        losses: list[float] = []
+        stats: dict[str, list[float]] = {"active": [], "pos_d": [], "neg_d": []}
+        out_of_time = False
+        for batch in bar:
+            prepared = [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
+                        for s in (index.samples[i] for i in batch)]
+            positive, negative = (torch.from_numpy(m).to(model.torch_device) for m in index.pair_masks(batch))
+            loss, info = _step(model, optimiser, prepared, positive, negative, config)
+            losses.append(loss)
+            for k in stats:
+                stats[k].append(info[k])
+            step += 1
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", active=f"{info['active']:.2f}")
+            if elapsed_before + time.monotonic() - started > budget_s:
+                out_of_time = True
+                break
+        bar.close()
+        if out_of_time:
+            print(f"time budget of {config.time_budget_min:g} min reached in epoch {epoch + 1}: keeping the checkpoint of "
+                  f"epoch {epoch}", file=sys.stderr)
+            break
+        scheduler.step()
+        epoch += 1
+        validation = validate(model, cache, val_seqs, config)
+        elapsed = elapsed_before + time.monotonic() - started
+        row = {"epoch": epoch, "step": step, "seconds": round(elapsed, 1),
+               "train_loss": float(np.mean(losses)) if losses else float("nan"),
+               **{k: float(np.nanmean(v)) if v else float("nan") for k, v in stats.items()}, **validation}
+        _append_log(out / "log.csv", row)
+        _save_checkpoint(model, out, config, command, epoch, step, elapsed, validation)
+        with atomic_write(state_path) as f:
+            torch.save({"network": model.network.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch, "step": step,
+                        "elapsed_s": elapsed}, f)
+        _plot(out / "log.csv", out / "curves.png")
+        print(f"epoch {epoch}: loss {row['train_loss']:.4f}, validation recall@1 {validation['val_recall_at_1']:.3f}, "
+              f"F1max {validation['val_f1_max']:.3f}", file=sys.stderr)
+    return TrainResult(out / f"{config.model}.pt", epoch, step, elapsed_before + time.monotonic() - started, validation)
+
+
+def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress: bool) -> None:
+    """Fill the cache once (the simulator renders, the preprocessing runs) before the first epoch."""
+    total = sum(len(s) for s in sequences)
+    with tqdm(total=total, desc="preparing samples", file=sys.stderr, disable=not progress, dynamic_ncols=True,
+              unit="scan") as bar:
+        for seq in sequences:
+            for i in range(len(seq)):
+                cache.get(seq, i)
+                bar.update(1)
+
+
+def _step(model: TorchDescriptorModel, optimiser: torch.optim.Optimizer, prepared: list, positive: torch.Tensor,
+          negative: torch.Tensor, config: TrainConfig) -> tuple[float, dict[str, float]]:
+    """One optimiser step; with multistage_chunk, the MinkLoc3Dv2 way (embed without grad, loss gradient w.r.t.
+    the embeddings, then recompute chunk by chunk with grad and backpropagate that gradient)."""
+    optimiser.zero_grad(set_to_none=True)
+    if config.multistage_chunk <= 0:
+        embeddings = model.embed(model.to_tensors(prepared))
+        loss, info = compute_loss(embeddings, positive, negative, config.loss)
+        loss.backward()
+    else:
+        with torch.no_grad():
+            embeddings = torch.cat([model.embed(model.to_tensors(prepared[i:i + config.multistage_chunk]))
+                                    for i in range(0, len(prepared), config.multistage_chunk)])
+        embeddings.requires_grad_(True)
+        loss, info = compute_loss(embeddings, positive, negative, config.loss)
+        loss.backward()
+        grad = embeddings.grad
+        for i in range(0, len(prepared), config.multistage_chunk):
+            chunk = model.embed(model.to_tensors(prepared[i:i + config.multistage_chunk]))
+            chunk.backward(grad[i:i + config.multistage_chunk])
+    torch.nn.utils.clip_grad_norm_(model.network.parameters(), 10.0)
+    optimiser.step()
+    return float(loss.detach()), info
+
+
+def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig, command: str, epoch: int, step: int,
+                     elapsed_s: float, validation: dict[str, float]) -> None:
+    info: dict[str, Any] = {
+        "training": {"command": command, "commit": _commit(), "data": list(config.data),
+                     "validation_data": list(config.validation), "epochs": epoch, "steps": step, "seed": config.seed,
+                     "wall_time_s": round(elapsed_s, 1),
+                     "config": _jsonable(asdict(config))},
+        "metrics": validation,
+    }
+    threshold = validation.get("val_threshold", float("nan"))
+    if np.isfinite(threshold) and threshold > 0:
+        info["distance_threshold"] = threshold
+    model.network.eval()
+    model.save_checkpoint(out / f"{config.model}.pt", info)
+    model.network.train()
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=Path(__file__).resolve().parents[2]).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=list))
+
+
+def _append_log(path: Path, row: dict[str, float]) -> None:
+    rows = list(csv.DictReader(path.open())) if path.is_file() else []
+    rows = [r for r in rows if int(r["epoch"]) < row["epoch"]] + [{k: row.get(k, "") for k in LOG_FIELDS}]
+    text = ",".join(LOG_FIELDS) + "\n" + "".join(",".join(str(r[k]) for k in LOG_FIELDS) + "\n" for r in rows)
+    atomic_write_text(path, text)
+
+
+def _last_validation(out: Path) -> dict[str, float]:
+    path = out / "log.csv"
+    if not path.is_file():
+        return {}
+    rows = list(csv.DictReader(path.open()))
+    return {k: float(rows[-1][k]) for k in ("val_recall_at_1", "val_f1_max", "val_threshold")} if rows else {}
+
+
+def _plot(log: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(log.open()))
+    epochs = [int(r["epoch"]) for r in rows]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), dpi=100)
+    left.plot(epochs, [float(r["train_loss"]) for r in rows], "o-")
+    left.set_xlabel("epoch")
+    left.set_ylabel("training loss")
+    for key in ("val_recall_at_1", "val_f1_max"):
+        right.plot(epochs, [float(r[key]) for r in rows], "o-", label=key)
+    right.set_xlabel("epoch")
+    right.set_ylim(0, 1)
+    right.legend()
+    fig.tight_layout()
+    with atomic_write(png) as f:
+        fig.savefig(f, format="png")
+    plt.close(fig)
