@@ -169,7 +169,8 @@ def voxel_downsample(points: np.ndarray, intensity: np.ndarray | None, voxel: fl
 
 def sample_indices(points: np.ndarray, mode: Sampling, n: int, rng: np.random.Generator) -> np.ndarray:
     """Indices giving exactly n points: random drop or top-up by repeating points (for raw scans: subsample or
-    pad to e.g. 20000), or farthest point sampling (run it after a voxel grid: it is O(n x points)).
+    pad to e.g. 20000), or farthest point sampling (lpr_core.nn.sampling.fps_order: open3d's C++ FPS, started from
+    the point farthest from the centroid, so the sample does not depend on the input order).
     An empty input gives no indices."""
     count = len(points)
     if count == 0:
@@ -177,18 +178,9 @@ def sample_indices(points: np.ndarray, mode: Sampling, n: int, rng: np.random.Ge
     if mode == "fps":
         if count <= n:
             return np.concatenate([np.arange(count), rng.integers(0, count, n - count)])
-        return farthest_point_sampling(points, n, int(rng.integers(0, count)))
+        from lpr_core.nn.sampling import fps_order  # imports torch: only models that ask for FPS pay for it
+
+        return fps_order(points, n)
     if count >= n:
         return np.sort(rng.choice(count, n, replace=False))
     return np.concatenate([np.arange(count), rng.integers(0, count, n - count)])
-
-
-def farthest_point_sampling(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """Greedy farthest point sampling: n indices, each the point farthest from those already chosen."""
-    chosen = np.empty(n, dtype=np.int64)
-    chosen[0] = start
-    dist = np.sum((points - points[start]) ** 2, axis=1)
-    for i in range(1, n):
-        chosen[i] = int(np.argmax(dist))
-        dist = np.minimum(dist, np.sum((points - points[chosen[i]]) ** 2, axis=1))
-    return chosen

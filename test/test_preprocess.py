@@ -7,7 +7,8 @@ import pytest
 
 from lpr_core.errors import ConfigError
 from lpr_core.io.readers import read_kitti_bin
-from lpr_core.preprocess import PreprocessConfig, Preprocessor, farthest_point_sampling, voxel_downsample
+from lpr_core.nn.sampling import fps_order
+from lpr_core.preprocess import PreprocessConfig, Preprocessor, voxel_downsample
 from lpr_core.scan import Scan
 
 
@@ -84,7 +85,7 @@ def test_same_scan_gives_the_same_points_and_another_seed_others(kitti_scan):
 
 def test_farthest_point_sampling_spreads_points_wider_than_random(kitti_scan):
     points, _ = voxel_downsample(kitti_scan.points, None, 0.5)
-    fps = points[farthest_point_sampling(points, 256)]
+    fps = points[fps_order(points, 256)]
     rand = points[np.random.default_rng(0).choice(len(points), 256, replace=False)]
 
     def min_gap(p: np.ndarray) -> float:

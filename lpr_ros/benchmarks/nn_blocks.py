@@ -1,7 +1,7 @@
 """`lpr bench nn_blocks`: FPS and neighbour searches of lpr_core.nn at batch 1 with 2 torch threads (the node's budget).
 
 Points are a random subset of KITTI object frame 000000 when the real data is present, else a synthetic street-like
-cloud. Baselines: open3d's FPS alone (which loses the order), the textbook numpy FPS loop and torch brute-force kNN.
+cloud. Baselines: open3d's FPS alone (which loses the order), torch's batched FPS and torch brute-force kNN.
 The octant search runs on the subset scaled into [-1, 1]; a raw scan is densest near the sensor, so r=0.1 holds far
 more pairs (`pairs`) than on a ground-removed submap.
 """
@@ -17,7 +17,6 @@ from scipy.spatial import cKDTree
 from lpr_core.nn import neighbors
 from lpr_core.nn.neighbors import knn, octant_search
 from lpr_core.nn.sampling import farthest_from_centroid, farthest_point_sample, fps_order
-from lpr_core.preprocess import farthest_point_sampling
 from lpr_core.timing import time_calls
 from lpr_ros.benchmarks import BenchOptions, BenchRow, real_data_dir
 
@@ -47,8 +46,6 @@ def run(options: BenchOptions) -> list[BenchRow]:
             add(f"  open3d FPS alone (input order) {n}->{m}", lambda pts=pts, m=m, s=start: _open3d_fps(pts, m, s),
                 points=n, samples=m)
             if n <= 4096:  # the loops are baselines: one size is enough
-                add(f"  numpy FPS loop {n}->{m}", lambda pts=pts, m=m, s=start: farthest_point_sampling(pts, m, s),
-                    points=n, samples=m)
                 tensor = torch.from_numpy(pts.astype(np.float32))[None]
                 add(f"  torch farthest_point_sample {n}->{m}", lambda t=tensor, m=m: farthest_point_sample(t, m),
                     points=n, samples=m)

@@ -1,0 +1,126 @@
+"""The contract every registered learned model keeps, on real simulated scans (camera images for MMDF):
+descriptor shape and size, parameter count, checkpoint size, determinism, point-order invariance, finite output
+for degenerate scans, a checkpoint round trip, and a few optimiser steps that lower a triplet loss."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lpr_core.config import load_detector_config
+from lpr_core.models import REGISTRY, available, load_model, model_class
+from lpr_core.models.torch_model import TorchDescriptorModel
+from lpr_core.scan import CameraFrame, Scan
+
+# descriptor size, and the parameter-count range (the paper's where published; else what a <= 10 MB checkpoint holds)
+EXPECTED = {
+    "fgf_net": (256, 200_000, 250_000),
+    "mmdf": (128, 100_000, 2_600_000),
+    "gcp_net": (256, 100_000, 2_600_000),
+    "mpoe_net": (256, 100_000, 2_600_000),
+    "ptnet_plt": (256, 50_000, 2_600_000),
+}
+CHECKPOINT_LIMIT_BYTES = 10 * 1024 * 1024
+LEARNED = [name for name in REGISTRY if name in available() and model_class(name).needs_checkpoint]
+
+
+def test_every_network_of_the_papers_is_registered():
+    assert set(EXPECTED) | {"scan_context"} == set(REGISTRY)
+
+
+@pytest.fixture(scope="module")
+def sim_scans() -> list[Scan]:
+    """Four simulated HDL-64 scans with camera images: 0 and 1 a metre apart, 2 and 3 far from both."""
+    from lpr_core.sim import SimConfig, simulate_drive
+
+    drive = simulate_drive(SimConfig(seed=5, scans=120, sensor="hdl64", camera=True))
+    return [drive.frame(i).scan for i in (0, 1, 60, 61)]
+
+
+def model_of(name: str) -> TorchDescriptorModel:
+    config = load_detector_config(model=name, overrides={"checkpoint": "none", "distance_threshold": 1.0})
+    return load_model(config, warn=lambda text: None)
+
+
+@pytest.fixture(scope="module", params=LEARNED)
+def model(request) -> TorchDescriptorModel:
+    torch.set_num_threads(2)
+    return model_of(request.param)
+
+
+def test_descriptor_shape_size_and_parameter_count(model, sim_scans, tmp_path):
+    dim, low, high = EXPECTED[model.name]
+    assert model.descriptor_shape == (dim,) and model.key_dim == dim
+    assert low <= model.parameter_count <= high, f"{model.name}: {model.parameter_count:,} parameters"
+    out = model.describe([model.prepare(s) for s in sim_scans[:2]])
+    assert out.shape == (2, dim) and out.dtype == np.float32 and np.isfinite(out).all()
+    model.save_checkpoint(tmp_path / "w.pt")
+    assert (tmp_path / "w.pt").stat().st_size <= CHECKPOINT_LIMIT_BYTES
+
+
+def test_the_same_scan_gives_the_same_descriptor_whatever_the_batch_and_point_order(model, sim_scans):
+    prepared = [model.prepare(s) for s in sim_scans[:3]]
+    batch = model.describe(prepared)
+    again = model.describe([prepared[1]])[0]
+    np.testing.assert_allclose(again, batch[1], rtol=1e-4, atol=1e-5)
+    shuffled = model.prepare(sim_scans[1])
+    order = np.random.default_rng(3).permutation(len(shuffled.points))
+    shuffled.points = shuffled.points[order]
+    if shuffled.intensity is not None:
+        shuffled.intensity = shuffled.intensity[order]
+    scale = float(np.linalg.norm(batch[1])) or 1.0
+    assert np.linalg.norm(model.describe([shuffled])[0] - batch[1]) <= 1e-3 * scale
+
+
+def degenerate_scans(camera: CameraFrame | None) -> dict[str, Scan]:
+    same = Scan(np.tile(np.array([[5.0, 1.0, 0.5]], np.float32), (5000, 1)), stamp_ns=1, intensity=np.ones(5000, np.float32),
+                camera=camera)
+    few = Scan(np.random.default_rng(0).uniform(-10, 10, (10, 3)).astype(np.float32), stamp_ns=2,
+               intensity=np.zeros(10, np.float32), camera=camera)
+    behind = Scan(np.random.default_rng(1).uniform([-40, -5, -1], [-5, 5, 2], (3000, 3)).astype(np.float32), stamp_ns=3,
+                  intensity=np.ones(3000, np.float32), camera=camera)  # behind the camera: nothing in view
+    return {"all points equal": same, "10 points": few, "no point in the camera's view": behind}
+
+
+def test_degenerate_scans_give_finite_descriptors(model, sim_scans):
+    for what, scan in degenerate_scans(sim_scans[0].camera).items():
+        prepared = model.prepare(scan)
+        assert len(prepared.points) == model.input_points, what
+        out = model.describe([prepared])
+        assert np.isfinite(out).all(), f"{model.name}: {what}"
+
+
+def test_a_checkpoint_round_trip_restores_the_descriptors(model, sim_scans, tmp_path):
+    prepared = [model.prepare(s) for s in sim_scans[:2]]
+    before = model.describe(prepared)
+    model.save_checkpoint(tmp_path / f"{model.name}.pt", {"distance_threshold": 0.5})
+    fresh = load_model(load_detector_config(model=model.name, overrides={"checkpoint": str(tmp_path / f"{model.name}.pt")}))
+    np.testing.assert_array_equal(fresh.describe(prepared), before)
+    assert fresh.calibrated_threshold == 0.5
+
+
+def test_a_few_optimiser_steps_lower_a_triplet_loss(sim_scans):
+    for name in LEARNED:
+        model = model_of(name)
+        net = model.network.train()
+        prepared = [model.prepare(s) for s in sim_scans]  # anchors 0 and 2, positives 1 and 3
+        inputs = model.to_tensors(prepared)
+        optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
+
+        def loss() -> torch.Tensor:
+            d = model.embed(inputs)
+            positive = (d[0] - d[1]).norm() + (d[2] - d[3]).norm()
+            negative = (d[0] - d[2]).norm() + (d[1] - d[3]).norm()
+            scale = d.norm(dim=1).mean().detach() + 1e-6
+            return torch.relu(scale + positive - negative)
+
+        first = float(loss())
+        for _ in range(8):
+            optimiser.zero_grad()
+            value = loss()
+            value.backward()
+            optimiser.step()
+        assert math.isfinite(first) and float(loss()) < first, name
