@@ -142,7 +142,10 @@ def edgeconv_loop(conv: EdgeConv, feats: torch.Tensor, idx: torch.Tensor) -> tor
     return F.leaky_relu(y, conv.negative_slope).amax(dim=-1)
 
 
-def test_edgeconv_equals_the_loop_over_edges_in_training_and_eval():
+@pytest.mark.parametrize("chunk_values", [None, 50])
+def test_edgeconv_equals_the_loop_over_edges_in_training_and_eval(chunk_values, monkeypatch):
+    if chunk_values:  # eval gathers a few queries at a time
+        monkeypatch.setattr("lpr_core.nn.edgeconv.CHUNK_VALUES", chunk_values)
     g = torch.Generator().manual_seed(1)
     feats = torch.randn(2, 3, 20, generator=g, dtype=torch.float64)
     idx = torch.randint(0, 20, (2, 12, 5), generator=g)
@@ -178,7 +181,11 @@ def test_efficient_attention_equals_its_formula_with_the_attention_map_written_o
     torch.testing.assert_close(out, attention.reprojection(torch.cat(heads, dim=1)))
 
 
-def test_frequency_guided_fusion_follows_equations_1_to_9_point_by_point():
+@pytest.mark.parametrize("chunked", [False, True])
+def test_frequency_guided_fusion_follows_equations_1_to_9_point_by_point(chunked, monkeypatch):
+    if chunked:  # a few points at a time
+        monkeypatch.setattr("lpr_core.models.fgf_net.CHUNK_VALUES", 1)
+        monkeypatch.setattr("lpr_core.models.fgf_net.MIN_CHUNK_POINTS", 5)
     g = torch.Generator().manual_seed(4)
     B, C, N, K, L = 2, 5, 12, 8, 3
     f_p = torch.randn(B, C, N, generator=g, dtype=torch.float64)
@@ -232,6 +239,7 @@ def test_the_sum_ablation_adds_point_and_voxel_features():
 @pytest.mark.parametrize("params", [
     {"low_frequency_bands": 32}, {"stage_points": [256, 1024]}, {"stage_channels": [64]}, {"attention_heads": 3},
     {"stage_voxel_levels": [1, 3]}, {"voxel_kernels": [5, 3]}, {"quantization_step": 0.0}, {"stage_points": [8192, 256]},
+    {"voxel_kernels": [4, 3, 3]}, {"voxel_strides": [1, 3, 2]},
 ])
 def test_inconsistent_parameters_are_refused_by_name(params):
     with pytest.raises(ConfigError, match="fgf_net"):

@@ -46,6 +46,8 @@ from lpr_core.nn.sparse_conv import MAX_COORDINATE, SparseConvBlock, SparseVoxel
 from lpr_core.preprocess import PreparedScan, PreprocessConfig
 
 Fusion = Literal["fgfm", "sum"]
+CHUNK_VALUES = 1 << 18  # the FGFM transforms at most this many neighbourhood values at a time (1 MB: stays in cache)
+MIN_CHUNK_POINTS = 64  # ... but never fewer points per step than this (large training batches)
 BandAggregation = Literal["mean", "sum"]
 
 
@@ -88,6 +90,10 @@ class FGFNetParams(ModelParams):
             fail("voxel_channels, voxel_kernels and voxel_strides must have the same length (one per sparse conv)")
         if not (len(self.stage_points) == len(self.stage_voxel_levels) == len(self.stage_channels) >= 1):
             fail("stage_points, stage_voxel_levels and stage_channels must have the same length (one per stage)")
+        if any(k < 1 or k % 2 == 0 for k in self.voxel_kernels):
+            fail(f"voxel_kernels must be positive odd sizes (a sparse kernel is centred on its voxel), got {self.voxel_kernels}")
+        if any(s < 1 or s & (s - 1) for s in self.voxel_strides):
+            fail(f"voxel_strides must be powers of two, got {self.voxel_strides}")
         if any(c < 1 for c in (*self.voxel_channels, *self.stage_channels, *self.head_hidden)):
             fail("channel counts must be >= 1")
         if list(self.stage_points) != sorted(self.stage_points, reverse=True) or self.stage_points[-1] < 1:
@@ -133,11 +139,22 @@ class FrequencyGuidedFusion(nn.Module):
         self.low_gate = nn.Conv1d(channels + 1, channels, 1)  # phi_l of eq. 7 (CA-LFE)
 
     def forward(self, f_p: torch.Tensor, f_v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        neighbourhood = index_points(f_p.transpose(1, 2), idx)  # (B, N, K, C): each point's K neighbours, self first
-        z = _dct(idx.shape[-1], f_p) @ neighbourhood  # eq. 1: orthonormal DCT-II along K
-        z_low, z_high = z[:, :, : self.low_bands], z[:, :, self.low_bands :]  # eq. 2-3
-        e_high = z_high.abs().mean(dim=(2, 3)).unsqueeze(1)  # eq. 4: (B, 1, N), l1 energy / (C |H|)
-        e_low = z_low.abs().mean(dim=(2, 3)).unsqueeze(1)
+        B, N, K = idx.shape
+        rows = f_p.transpose(1, 2)  # (B, N, C)
+        step = max(MIN_CHUNK_POINTS, CHUNK_VALUES // max(1, B * K * f_p.shape[1]))
+        parts = [self._fuse(rows, f_p[..., lo : lo + step], f_v[..., lo : lo + step], idx[:, lo : lo + step])
+                 for lo in range(0, N, step)]  # a chunk of points at a time: the (B, K, n, C) spectra stay in cache
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
+
+    def _fuse(self, rows: torch.Tensor, f_p: torch.Tensor, f_v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Eq. 1-9 for n points: rows (B, N, C) all point features, f_p and f_v (B, C, n), idx (B, n, K)."""
+        B, n, K = idx.shape
+        C = rows.shape[2]
+        neighbourhood = index_points(rows, idx.transpose(1, 2))  # (B, K, n, C): each point's K neighbours, self first
+        z = (_dct(K, rows) @ neighbourhood.view(B, K, n * C)).view(B, K, n, C)  # eq. 1: orthonormal DCT-II along K
+        z_low, z_high = z[:, : self.low_bands], z[:, self.low_bands :]  # eq. 2-3
+        e_high = _l1_energy(z_high)  # eq. 4: (B, 1, n)
+        e_low = _l1_energy(z_low)
         g_high = torch.sigmoid(self.high_gate(torch.cat([f_v, e_high], dim=1)))  # eq. 5
         g_low = torch.sigmoid(self.low_gate(torch.cat([f_v, e_low], dim=1)))  # eq. 7
         f_p_high = f_p + g_high * self._aggregate(z_high)  # eq. 6 (the gate is constant along the band)
@@ -145,8 +162,8 @@ class FrequencyGuidedFusion(nn.Module):
         return f_p_high + f_v_low  # eq. 9
 
     def _aggregate(self, band: torch.Tensor) -> torch.Tensor:
-        """Agg along the band of (B, N, k, C) coefficients -> (B, C, N)."""
-        return (band.mean(dim=2) if self.aggregation == "mean" else band.sum(dim=2)).transpose(1, 2)
+        """Agg along the band of (B, k, N, C) coefficients -> (B, C, N)."""
+        return (band.mean(dim=1) if self.aggregation == "mean" else band.sum(dim=1)).transpose(1, 2)
 
 
 class EfficientTransformer(nn.Module):
@@ -256,6 +273,12 @@ class FGFNet(TorchDescriptorModel):
                               f"got sizes {sorted(sizes)}")
         ordered = np.stack([fps_reorder(s.points, first) for s in batch]).astype(np.float32, copy=False)
         return {"points": torch.from_numpy(ordered)}
+
+
+def _l1_energy(band: torch.Tensor) -> torch.Tensor:
+    """Eq. 4: per point, the mean |coefficient| over channels and band of (B, k, N, C) coefficients -> (B, 1, N)."""
+    k, C = band.shape[1], band.shape[3]
+    return (torch.linalg.vector_norm(band, ord=1, dim=(1, 3)) / (k * C)).unsqueeze(1)
 
 
 def _dct(n: int, like: torch.Tensor) -> torch.Tensor:
