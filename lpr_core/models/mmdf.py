@@ -16,8 +16,9 @@ with ImageNet statistics, each point's pixel in that image (projected from the m
 PreparedScan, with lpr_core.camera.project) and whether it is in view. Points not in view get no image feature.
 
 Sizes: the paper's widths (64..512 for both branches), a 640 x 192 image and 64 clusters x 1024-d into 128 make
-~11M parameters (43 MB) and ~270 GMAC per scan; the default here is narrower (config/mmdf.yaml) and the paper's
-size is kept as config/mmdf_paper.yaml.
+11.2M parameters (43 MB) and 194 GMAC per scan (190 of them in the image module); the CPU default
+(config/mmdf.yaml: 320 x 96, widths 32..256 and 16..128, 32 clusters) has 1.87M parameters (7.2 MB) and 3.7 GMAC.
+The paper's size is kept as config/mmdf_paper.yaml.
 """
 
 from __future__ import annotations
