@@ -31,7 +31,7 @@ from lpr_core.errors import ConfigError
 from lpr_core.nn.neighbors import index_points, knn
 from lpr_core.nn.sampling import check_positive_int
 
-CHUNK_ELEMENTS = 1 << 18  # aligned_max's CPU chunks hold at most this many (point, neighbour, channel) products
+CHUNK_ELEMENTS = 1 << 17  # aligned_max's CPU chunks hold at most this many (point, neighbour, channel) products
 _HASH_PRIMES = np.array([0x9E3779B185EBCA87, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 
 
@@ -84,6 +84,21 @@ def aligned_max(directions: torch.Tensor, support: torch.Tensor, idx: torch.Tens
     return out.view(B, N, C)
 
 
+def _sum_supports(best: torch.Tensor, supports: int) -> torch.Tensor:
+    """(B, N, supports * C) -> (B, N, C): the sum over supports (a plain view for one support)."""
+    if supports == 1:
+        return best
+    B, N, SC = best.shape
+    return best.view(B, N, supports, SC // supports).sum(dim=2)
+
+
+def _affine(rows: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """rows (B, N, C_in) @ weight + bias (+ add), in one BLAS call (bias and addend fused into the product)."""
+    B = rows.shape[0]
+    base = bias if add is None else add + bias
+    return torch.baddbmm(base.expand(B, rows.shape[1], -1), rows, weight.expand(B, -1, -1))
+
+
 class SurfaceConv(nn.Module):
     """3D-GCN surface convolution: per kernel, the sum over supports of the best-aligned neighbour direction."""
 
@@ -98,9 +113,8 @@ class SurfaceConv(nn.Module):
 
     def forward(self, directions: torch.Tensor) -> torch.Tensor:
         """Neighbour directions (B, N, K, 3) -> features (B, kernels, N)."""
-        B, N, _, _ = directions.shape
-        best = aligned_max(directions, self.directions).view(B, N, self.supports, self.kernels)
-        return best.sum(dim=2).transpose(1, 2)
+        best = aligned_max(directions, self.directions)
+        return _sum_supports(best, self.supports).transpose(1, 2)
 
 
 class GraphConv(nn.Module):
@@ -123,13 +137,11 @@ class GraphConv(nn.Module):
         """Features (B, C_in, N), neighbours idx (B, N, K) and their unit directions (B, N, K, 3) -> (B, C_out, N)."""
         if feats.shape[1] != self.in_channels:
             raise ConfigError(f"GraphConv expects {self.in_channels} input channels, got {feats.shape[1]}")
-        B, N = idx.shape[:2]
         out = self.out_channels
         rows = feats.transpose(1, 2)  # (B, N, C_in): a view of point-major storage
-        centre = rows @ self.weight[:, :out] + self.bias[:out]  # (B, N, out)
-        support = rows @ self.weight[:, out:] + self.bias[out:]  # (B, N, supports * out)
-        activation = aligned_max(directions, self.directions, idx, support).view(B, N, self.supports, out).sum(dim=2)
-        return (centre + activation).transpose(1, 2)
+        support = _affine(rows, self.weight[:, out:], self.bias[out:])  # (B, N, supports * out)
+        activation = _sum_supports(aligned_max(directions, self.directions, idx, support), self.supports)
+        return _affine(rows, self.weight[:, :out], self.bias[:out], activation).transpose(1, 2)  # + centre term
 
 
 class GraphMaxPool(nn.Module):
