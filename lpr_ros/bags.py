@@ -1,8 +1,10 @@
 """ROS 2 bags through rosbags (no ROS install needed): writing a simulated drive.
 
-A drive bag holds, per scan and at the scan's stamp: /points (sensor_msgs/PointCloud2: x y z intensity ring time),
-/image (sensor_msgs/Image rgb8) and /camera_info (sensor_msgs/CameraInfo) when the camera is on, and /odom
-(nav_msgs/Odometry of the LiDAR frame in `odom`, drifting like wheel odometry).
+A drive bag holds, per scan and at the scan's stamp: /points (sensor_msgs/PointCloud2: x y z intensity ring time;
+intensity float32 on the drive's SimConfig.intensity_max scale, 0-255 unless set or randomised), /image
+(sensor_msgs/Image rgb8) and /camera_info (sensor_msgs/CameraInfo) when the camera is on, and /odom
+(nav_msgs/Odometry of the LiDAR frame in `odom`, drifting like wheel odometry). The LiDAR-to-camera extrinsic is
+not a topic (there is no /tf): `lpr sim` writes it to params.yaml beside the bag.
 """
 
 from __future__ import annotations

@@ -167,18 +167,20 @@ def markdown_table(stats: Sequence[RealismStats]) -> str:
 
 
 def plot_top_views(sets: Sequence[ScanSet], path: Path, pick: Iterable[int] | None = None) -> None:
-    """Top views (colour = height) of one scan of each set side by side, over histograms of z and intensity."""
+    """Top views (colour = height) of one scan of each set side by side, over each set's z and intensity histograms."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from lpr_core.files import atomic_write
+
     sets = list(sets)
     picks = list(pick) if pick is not None else [len(s.scans) // 2 for s in sets]
-    fig, axes = plt.subplots(2, len(sets), figsize=(6 * len(sets), 10.5), dpi=100, squeeze=False,
-                             gridspec_kw={"height_ratios": [3, 1.3]})
+    fig, axes = plt.subplots(3, len(sets), figsize=(6 * len(sets), 12), dpi=100, squeeze=False,
+                             gridspec_kw={"height_ratios": [3, 1, 1]})
     for k, (s, i) in enumerate(zip(sets, picks, strict=True)):
-        points, intensity = s.scans[i]
+        points, _ = s.scans[i]
         inside = np.max(np.abs(points[:, :2]), axis=1) < 50.0
         ax = axes[0][k]
         ax.scatter(points[inside, 0], points[inside, 1], c=np.clip(points[inside, 2], -2.5, 3.0), s=0.05, cmap="viridis",
@@ -186,16 +188,15 @@ def plot_top_views(sets: Sequence[ScanSet], path: Path, pick: Iterable[int] | No
         ax.set_aspect("equal")
         ax.set_xlim(-50, 50)
         ax.set_ylim(-50, 50)
-        ax.set_title(f"{s.name}\nscan {i + 1} of {len(s.scans)}: {len(points):,} points", fontsize=9)
-        hist = axes[1][k]
-        hist.hist(np.clip(points[:, 2], -3, 6), bins=90, density=True, color="tab:blue", alpha=0.6, label="z (m)")
-        hist.set_xlabel("z (m)  |  intensity / 50 (0-255 scale)", fontsize=8)
-        hist.hist(np.clip(intensity, 0, 255) / 50.0, bins=90, density=True, color="tab:orange", alpha=0.6,
-                  label="intensity / 50")
-        hist.legend(fontsize=7)
+        ax.set_title(f"{s.name}\nscan {i + 1} of {len(s.scans)}: {len(points):,} points (colour: z, -2.5..3 m)", fontsize=9)
+        allp = np.concatenate([p for p, _ in s.scans])
+        intensity = np.concatenate([v for _, v in s.scans])
+        axes[1][k].hist(np.clip(allp[:, 2], -3, 6), bins=90, range=(-3, 6), density=True, color="tab:blue")
+        axes[1][k].axvline(GROUND_Z_M, color="k", lw=0.8, ls="--")
+        axes[1][k].set_xlabel(f"z (m), all {len(s.scans)} scans; dashed: the ground cut at {GROUND_Z_M:g} m", fontsize=8)
+        axes[2][k].hist(np.clip(intensity, 0, 255), bins=64, range=(0, 255), density=True, color="tab:orange")
+        axes[2][k].set_xlabel("intensity on a 0-255 scale", fontsize=8)
     fig.tight_layout()
-    from lpr_core.files import atomic_write
-
     with atomic_write(path, "wb") as f:
         fig.savefig(f, format="png")
     plt.close(fig)

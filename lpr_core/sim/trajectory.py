@@ -100,10 +100,11 @@ TOUR_MIN_LAP_M = 380.0  # the outer lap of the tour: > 30 s at ~9 m/s, so its re
 
 
 def _tour(roads: GridRoads, c: int, length_m: float) -> list[tuple[int, int]]:
-    """The tour on the nearby 2 x 2 blocks whose whole tour is shortest among those with a lap of TOUR_MIN_LAP_M."""
+    """The tour on the 2 x 2 blocks near the origin (within 3 streets) whose whole tour is shortest among those with a
+    lap of at least TOUR_MIN_LAP_M."""
     options = []
-    for a in (c - 1, c, c + 1):
-        for b in (c - 1, c, c + 1):
+    for a in range(c - 3, c + 4):
+        for b in range(c - 3, c + 4):
             tour, lap = tour_junctions(a, b)
             options.append((_route_length(roads, [lap[-1], *lap]) >= TOUR_MIN_LAP_M, -_route_length(roads, tour), a, b))
     _, _, a, b = max(options)

@@ -1,5 +1,6 @@
-"""`lpr bench sim`: simulated scans per second per sensor (LiDAR alone, and with the camera image), building a
-world, and writing rendered frames into a bag (sqlite3, mcap)."""
+"""`lpr bench sim`: simulated scans per second per sensor (LiDAR alone, and with the camera image), with moving
+cars and with randomised settings, building the world of the default drive, and writing rendered frames into a
+bag (sqlite3, mcap)."""
 
 from __future__ import annotations
 
@@ -19,29 +20,32 @@ def run(options: BenchOptions) -> list[BenchRow]:
 
     repeat = 3 if options.quick else 10
     rows = [_build_row(options)]
-    cases = [(name, camera, 2) for name in SENSORS for camera in (False, True)] + [("hdl64", True, 1)]
-    rows += [_scan_row(options, name, camera, stride, repeat) for name, camera, stride in cases]
+    cases = [(name, camera, 2, {}) for name in SENSORS for camera in (False, True)] + [("hdl64", True, 1, {})]
+    cases += [("hdl64", False, 2, {"moving_cars": 12}), ("hdl64", False, 2, {"randomize": True})]
+    rows += [_scan_row(options, name, camera, stride, extra, repeat) for name, camera, stride, extra in cases]
     return rows + _bag_rows(options, repeat)
 
 
 def _build_row(options: BenchOptions) -> BenchRow:
+    """World, route and traffic of the default drive (the 800-scan tour): what every `lpr sim` and training drive pays first."""
     from lpr_core.sim import SimConfig, simulate_drive
 
-    seconds, triangles = [], 0
+    seconds, triangles, scans = [], 0, 0
     for k in range(1 if options.quick else 3):
         t0 = time.perf_counter()
-        drive = simulate_drive(SimConfig(seed=options.seed + k, scans=300))
+        drive = simulate_drive(SimConfig(seed=options.seed + k))
         seconds.append(time.perf_counter() - t0)
-        triangles = drive.world.n_triangles
-    return BenchRow(SUITE, "world + trajectory build (300-scan loop)", Timing.from_seconds(seconds), {"triangles": triangles})
+        triangles, scans = drive.world.n_triangles, len(drive)
+    return BenchRow(SUITE, f"world + trajectory build ({scans}-scan tour)", Timing.from_seconds(seconds),
+                    {"triangles": triangles})
 
 
-def _scan_row(options: BenchOptions, sensor: str, camera: bool, stride: int, repeat: int) -> BenchRow:
+def _scan_row(options: BenchOptions, sensor: str, camera: bool, stride: int, extra: dict, repeat: int) -> BenchRow:
     """Rendering one frame (LiDAR sweep, and the camera image when on), cycling through a short drive."""
     from lpr_core.sim import SimConfig, simulate_drive
 
     drive = simulate_drive(SimConfig(seed=options.seed, scans=repeat + 2, sensor=sensor, camera=camera,
-                                     camera_render_stride=stride))
+                                     camera_render_stride=stride, **extra))
     points: list[int] = []
 
     def render_next() -> None:
@@ -49,6 +53,7 @@ def _scan_row(options: BenchOptions, sensor: str, camera: bool, stride: int, rep
 
     timing = time_calls(render_next, repeat=repeat, warmup=1)
     label = (f" + camera 1242x375{' (a ray per pixel)' if stride == 1 else ''}") if camera else ""
+    label += "".join(f", {k.replace('_', ' ')}" + ("" if v is True else f" {v}") for k, v in extra.items())
     return BenchRow(SUITE, f"scan {sensor}{label}", timing,
                     {"scans_per_s": 1e3 / timing.mean_ms, "points": int(sum(points) / len(points))})
 
