@@ -1,9 +1,9 @@
 # MPOE-Net (multi-scale point octree encoding, lpr_core/models/mpoe_net.py): parameters of loop_closure_node and
 # `lpr replay`. Use: loop_closure_node --ros-args --params-file config/mpoe_net.yaml  (or -p name:=value)
-# CPU default: the paper's network with half the points per stage (FPS 1024/512/256/128, the paper's radii) so that
-# a scan takes <= 100 ms on a 2-core CPU, and small multi-NetVLAD heads (16 clusters x 64-d per scale, 32-d each)
-# for a <= 10 MB checkpoint (2.53M parameters, 9.7 MiB). The paper's stages and full heads (18.9M parameters,
-# 72 MiB): config/mpoe_net_paper.yaml.
+# CPU default, for ~100 ms a scan end to end on a 2-core CPU and a <= 10 MB checkpoint: the paper's network with half
+# the points per stage (FPS 1024/512/256/128, the paper's radii), octant neighbours taken within each stage's own FPS
+# sample, and small multi-NetVLAD heads (16 clusters over 64-d features per scale, 32-d each): 2.53M parameters,
+# a 9.7 MiB checkpoint. The paper's stages with full heads (18.9M parameters, 72 MiB): config/mpoe_net_paper.yaml.
 /**:
   ros__parameters:
     model: mpoe_net
@@ -39,6 +39,8 @@
       widths: [64, 128, 256, 512]             # [C] C_i, each stage's output width
       branch_widths: [64, 64, 128, 256]       # [R SOE-Net pointSIFT out_channel] width of the (1,2) convs
       share_branches: false                   # [C] separate conv stacks for the nearest and the farthest branch
+      search_ref: sampled                     # [C] octant neighbours among the stage's own FPS sample (stage 1 sees
+                                              # its 1024 points; "previous": all 4096, +~25 ms a scan on this CPU)
       attention_groups: 8                     # [P] G of the grouped offset attention
       attention: [true, true, true, true]     # [P] grouped offset attention after each stage
       fp_widths: [64, 64, 64, 64]             # [C] width of F'_1..F'_4 (F'_4 = MLP(F_4)); NetVLAD input width

@@ -38,6 +38,8 @@
       widths: [64, 128, 256, 512]             # [C] C_i, each stage's output width
       branch_widths: [64, 64, 128, 256]       # [R SOE-Net pointSIFT out_channel] width of the (1,2) convs
       share_branches: false                   # [C] separate conv stacks for the nearest and the farthest branch
+      search_ref: previous                    # [C] octant neighbours among the previous stage's points (stage 1: all
+                                              # 4096; the paper's text also reads as "sampled", its own FPS sample)
       attention_groups: 8                     # [P] G of the grouped offset attention
       attention: [true, true, true, true]     # [P] grouped offset attention after each stage
       fp_widths: [64, 128, 256, 512]          # [C] width of F'_1..F'_4 (F'_4 = MLP(F_4))

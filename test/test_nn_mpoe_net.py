@@ -193,6 +193,18 @@ def test_stages_take_prefixes_of_the_fps_order_and_give_the_configured_widths():
     torch.testing.assert_close(out.norm(dim=1), torch.ones(2))
 
 
+def test_sampled_search_takes_octant_neighbours_from_the_stage_sample_only():
+    torch.manual_seed(4)
+    net = MPOENetwork(replace(SMALL, search_ref="sampled")).eval()
+    points = torch.rand(1, 256, 3) * 2 - 1
+    moved = points.clone()
+    moved[:, 128:] += 0.05  # points FPS left out of stage 1 (first 128): never anyone's neighbour now
+    with torch.no_grad():
+        torch.testing.assert_close(net.encode(points)[1][0], net.encode(moved)[1][0])
+        previous = MPOENetwork(replace(SMALL, search_ref="previous")).eval()
+        assert not torch.allclose(previous.encode(points)[1][0], previous.encode(moved)[1][0])
+
+
 def test_all_points_equal_give_a_finite_descriptor():
     net = MPOENetwork(SMALL).eval()
     with torch.no_grad():
@@ -223,6 +235,8 @@ def test_params_refuse_inconsistent_stages():
         replace(SMALL, stage_points=(512, 64, 32, 16))
     with pytest.raises(ConfigError, match="multiples of attention_groups"):
         replace(SMALL, widths=(12, 16, 32, 32))
+    with pytest.raises(ConfigError, match="search_ref"):
+        replace(SMALL, search_ref="all")
     with pytest.raises(ConfigError, match="fp_widths needs one value per stage"):
         replace(SMALL, fp_widths=(8, 8, 8))
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -58,6 +59,9 @@ class MPOENetParams(ModelParams):
     widths: tuple[int, ...] = (64, 128, 256, 512)  # [C] C_i, each stage's output width
     branch_widths: tuple[int, ...] = (64, 64, 128, 256)  # [R SOE-Net pointSIFT_module out_channel] branch conv width
     share_branches: bool = False  # [C] one conv stack for the nearest and the farthest branch (halves its weights)
+    search_ref: Literal["previous", "sampled"] = "sampled"  # [C] where the octant neighbours come from: the stage's
+    # own FPS sample (the paper's "S8N ... of the new feature matrix" read literally; ~4x cheaper at stage 1, which then
+    # sees only its 1024 points) or the previous stage's points ("previous": PointNet++ convention, stage 1 all 4096)
     attention_groups: int = 8  # [P] G of the grouped offset attention
     attention: tuple[bool, ...] = (True, True, True, True)  # [P] grouped offset attention after each stage
     fp_widths: tuple[int, ...] = (64, 64, 64, 64)  # [C] width of F'_1..F'_4 (F'_4 = MLP(F_4), nothing above it)
@@ -77,6 +81,8 @@ class MPOENetParams(ModelParams):
         if any(b < 1 or b > a for a, b in itertools.pairwise(sizes)):
             raise ConfigError(f"mpoe_net.stage_points must be positive and non-increasing from input_points "
                               f"({self.input_points}), got {self.stage_points}")
+        if self.search_ref not in ("previous", "sampled"):
+            raise ConfigError(f"mpoe_net.search_ref must be previous or sampled, not {self.search_ref!r}")
         if any(r <= 0 for r in self.radii):
             raise ConfigError(f"mpoe_net.radii must be positive, got {self.radii}")
         counts = (*self.widths, *self.branch_widths, *self.fp_widths, *self.clusters, *self.vlad_dims,
@@ -153,6 +159,7 @@ class MPOENetwork(nn.Module):
     def __init__(self, p: MPOENetParams) -> None:
         super().__init__()
         self.stage_points = p.stage_points
+        self.search_ref = p.search_ref
         cin = (0, *p.widths[:-1])
         self.encoders = nn.ModuleList(
             PointOE(c, b, w, r, p.share_branches) for c, b, w, r in zip(cin, p.branch_widths, p.widths, p.radii, strict=True))
@@ -175,6 +182,8 @@ class MPOENetwork(nn.Module):
         xyz, feats = points, None
         all_xyz, all_feats = [], []
         for encoder, attention, m in zip(self.encoders, self.attentions, self.stage_points, strict=True):
+            if self.search_ref == "sampled":
+                xyz, feats = xyz[:, :m], None if feats is None else feats[:, :m]
             refined = attention(encoder(xyz, feats, m).transpose(1, 2))  # (B, C_i, m): attention is channels-first
             feats = refined.transpose(1, 2).contiguous()  # the next PointOE gathers rows: channels-last
             xyz = xyz[:, :m]
