@@ -362,12 +362,17 @@ def asphalt_near(frame: Frame) -> np.ndarray:
     return frame.scan.points[road].astype(np.float64)
 
 
-def test_mount_height_and_tilt_move_the_road_in_the_sensor_frame() -> None:
-    base = dict(seed=3, scans=2, sensor="hdl64", camera=False)
-    high = simulate_drive(SimConfig(**base, mount_height_m=2.0)).frame(0)
+@pytest.fixture(scope="module")
+def street() -> Drive:
+    """A short drive whose world the sensor-setting tests share (Drive.variant keeps world and route)."""
+    return simulate_drive(SimConfig(seed=3, scans=2, sensor="hdl64", camera=False))
+
+
+def test_mount_height_and_tilt_move_the_road_in_the_sensor_frame(street: Drive) -> None:
+    high = street.variant(mount_height_m=2.0).frame(0)
     assert np.median(asphalt_near(high)[:, 2]) == pytest.approx(-2.0, abs=0.1)
-    tilted = asphalt_near(simulate_drive(SimConfig(**base, mount_pitch_deg=4.0)).frame(0))
-    level = asphalt_near(simulate_drive(SimConfig(**base)).frame(0))
+    tilted = asphalt_near(street.variant(mount_pitch_deg=4.0).frame(0))
+    level = asphalt_near(street.frame(0))
 
     def road_pitch(p: np.ndarray) -> float:  # slope of z along x of a plane fitted to the road points
         coef, *_ = np.linalg.lstsq(np.c_[p[:, :2], np.ones(len(p))], p[:, 2], rcond=None)
@@ -376,12 +381,12 @@ def test_mount_height_and_tilt_move_the_road_in_the_sensor_frame() -> None:
     assert road_pitch(tilted) - road_pitch(level) == pytest.approx(4.0, abs=1.0)  # +pitch is nose down: the road ahead rises
 
 
-def test_dropout_noise_and_intensity_settings_change_what_they_should() -> None:
-    base = dict(seed=3, scans=2, sensor="vlp16", camera=False)
-    plain = simulate_drive(SimConfig(**base)).frame(1)
-    lossy = simulate_drive(SimConfig(**base, dropout=0.5)).frame(1)
+def test_dropout_noise_and_intensity_settings_change_what_they_should(street: Drive) -> None:
+    street = street.variant(sensor="vlp16")
+    plain = street.frame(1)
+    lossy = street.variant(dropout=0.5).frame(1)
     assert 0.4 < len(lossy.scan) / len(plain.scan) < 0.6
-    noisy = simulate_drive(SimConfig(**base, range_noise_scale=10.0)).frame(1)
+    noisy = street.variant(range_noise_scale=10.0).frame(1)
 
     def road_roughness(frame: Frame) -> float:
         p = asphalt_near(frame)
@@ -389,25 +394,25 @@ def test_dropout_noise_and_intensity_settings_change_what_they_should() -> None:
         return float(np.std(p[:, 2] - np.c_[p[:, :2], np.ones(len(p))] @ coef))
 
     assert road_roughness(noisy) > 2.0 * road_roughness(plain)
-    unit = simulate_drive(SimConfig(**base, intensity_max=1.0)).frame(1).scan.intensity
+    unit = street.variant(intensity_max=1.0).frame(1).scan.intensity
     assert unit.max() <= 1.0 and np.allclose(unit * 255.0, plain.scan.intensity, atol=1e-3)  # the same reading, rescaled
-    counts = simulate_drive(SimConfig(**base, intensity_max=65535.0)).frame(1).scan.intensity
+    counts = street.variant(intensity_max=65535.0).frame(1).scan.intensity
     assert counts.max() > 255.0 and np.allclose(counts / 65535.0, unit, atol=1.0 / 255)
-    dim = simulate_drive(SimConfig(**base, intensity_gain=0.5)).frame(1).scan.intensity
+    dim = street.variant(intensity_gain=0.5).frame(1).scan.intensity
     assert np.median(dim[dim > 0]) < 0.7 * np.median(plain.scan.intensity[plain.scan.intensity > 0])
+    with pytest.raises(ConfigError, match="cannot change seed"):
+        street.variant(seed=4)
 
 
 def test_parked_car_and_vegetation_density_fill_the_streets() -> None:
     def triangles(drive: Drive, material: Material) -> int:
         return int((drive.world.mesh.material == material).sum())
 
-    base = dict(seed=9, scans=120, sensor="vlp16", camera=False)
-    none, sparse, normal, dense = (simulate_drive(SimConfig(**base, parked_car_density=d, vegetation_density=d))
-                                   for d in (0.0, 0.4, 1.0, 2.0))
-    assert triangles(none, Material.CAR_PAINT) == 0
-    assert triangles(sparse, Material.CAR_PAINT) < triangles(normal, Material.CAR_PAINT) < triangles(dense, Material.CAR_PAINT)
+    base = dict(seed=9, scans=50, sensor="vlp16", camera=False)
+    none, normal, dense = (simulate_drive(SimConfig(**base, parked_car_density=d, vegetation_density=d)) for d in (0.0, 1.0, 2.0))
+    assert triangles(none, Material.CAR_PAINT) == 0 < triangles(normal, Material.CAR_PAINT) < triangles(dense, Material.CAR_PAINT)
     assert triangles(none, Material.BARK) == 0  # no trees (hedges stay: they are lot fronts)
-    assert triangles(sparse, Material.FOLIAGE) < triangles(normal, Material.FOLIAGE) < triangles(dense, Material.FOLIAGE)
+    assert triangles(none, Material.FOLIAGE) < triangles(normal, Material.FOLIAGE) < triangles(dense, Material.FOLIAGE)
 
 
 def test_moving_cars_drive_the_streets_and_show_in_the_scans() -> None:

@@ -18,11 +18,12 @@ get their own RaycastingScene.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lpr_core.errors import ConfigError
 from lpr_core.evaluation import LoopProtocol, revisit_mask
 from lpr_core.scan import Scan
 from lpr_core.sim.camera import CameraModel, render
@@ -42,7 +43,11 @@ from lpr_core.sim.trajectory import (
 )
 from lpr_core.sim.world import Overlay, World, WorldSpec, build_world_from
 
-__all__ = ["SIM_PROTOCOL", "START_STAMP_NS", "Drive", "Frame", "SimConfig", "simulate_drive"]
+__all__ = ["SENSOR_FIELDS", "SIM_PROTOCOL", "START_STAMP_NS", "Drive", "Frame", "SimConfig", "simulate_drive"]
+# What Drive.variant may change: everything that is the sensor's, nothing that shapes the world or the route.
+SENSOR_FIELDS = ("sensor", "camera", "camera_render_stride", "motion_distortion", "odom_scale_error", "odom_yaw_bias_deg_s",
+                 "mount_height_m", "mount_roll_deg", "mount_pitch_deg", "dropout", "range_noise_scale", "intensity_gain",
+                 "intensity_max")
 # Short drives of a few hundred 0.1 s scans revisit within tens of seconds: ground-truth revisits count after 10 s
 # (~100 m) here. The default tour's revisits come more than 30 s after the first pass (the node's default window).
 SIM_PROTOCOL = LoopProtocol(exclusion_window_s=10.0)
@@ -77,6 +82,17 @@ class Drive:
 
     def __reduce__(self) -> tuple:
         return simulate_drive, (self.config,)
+
+    def variant(self, **changes: object) -> Drive:
+        """The same world, route and traffic seen by another sensor setup (SENSOR_FIELDS only): a cheap way to vary
+        the sensor, its mount, noise and intensity without building the world again."""
+        unknown = sorted(set(changes) - set(SENSOR_FIELDS))
+        if unknown:
+            raise ConfigError(f"a variant keeps the world and route: it cannot change {', '.join(unknown)} "
+                              f"(it can change {', '.join(SENSOR_FIELDS)})")
+        config = replace(self.config, **changes)
+        config.validate()
+        return Drive(config, self.world, self.trajectory, self.traffic)
 
     def __len__(self) -> int:
         return self.config.scans
