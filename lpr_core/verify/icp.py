@@ -45,6 +45,8 @@ class VerificationConfig:
     icp_correspondence_m: tuple[float, ...] = (3.0, 1.5)  # coarse ICP stages: max correspondence distance of each
     max_correspondence_m: float = 1.0  # final ICP stage (full clouds); fitness, RMSE and covariance use pairs closer
     icp_iterations: int = 30  # ICP iterations per stage at most (each stops earlier once it converges)
+    icp_relative_change: float = 1e-4  # ... converged when fitness and RMSE change by less than this (relative)
+    seed_iterations: int = 10  # several seeds: each gets this many coarse iterations at the first stage; the best goes on
     min_fitness: float = 0.5  # accept: at least this share of query points has a match point within max_correspondence_m
     max_rmse_m: float = 0.3  # accept: ... the point-to-plane RMSE of those pairs is at most this (m)
     min_structure_fitness: float = 0.35  # accept: ... and at least this share of the query's structure points fits
@@ -56,7 +58,7 @@ class VerificationConfig:
     fpfh_radius_m: float = 5.0  # FPFH feature radius (~5 x coarse_voxel_m) ...
     fpfh_max_nn: int = 100  # ... at most this many neighbours
     ransac_distance_m: float = 1.5  # RANSAC inlier distance (~1.5 x coarse_voxel_m)
-    ransac_iterations: int = 20000  # RANSAC hypotheses at most ...
+    ransac_iterations: int = 3000  # RANSAC hypotheses at most ...
     ransac_confidence: float = 0.999  # ... fewer when this confidence is reached
     ransac_edge_ratio: float = 0.9  # prune hypotheses whose edge lengths differ by more than this ratio
     min_points: int = 100  # a cloud with fewer points is rejected without registration
@@ -67,11 +69,12 @@ class VerificationConfig:
 
     def __post_init__(self) -> None:
         positive = ("voxel_size_m", "normal_radius_m", "coarse_voxel_m", "max_correspondence_m", "max_rmse_m",
-                    "structure_distance_m", "fpfh_radius_m", "ransac_distance_m", "covariance_scale", "min_variance")
+                    "structure_distance_m", "icp_relative_change", "fpfh_radius_m", "ransac_distance_m",
+                    "covariance_scale", "min_variance")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"verification.{name} must be positive, got {getattr(self, name)}")
-        for name in ("normal_max_nn", "icp_iterations", "fpfh_max_nn", "ransac_iterations", "min_points"):
+        for name in ("normal_max_nn", "icp_iterations", "seed_iterations", "fpfh_max_nn", "ransac_iterations", "min_points"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"verification.{name} must be at least 1, got {getattr(self, name)}")
         if not self.icp_correspondence_m or not all(d > 0 for d in self.icp_correspondence_m):
@@ -164,12 +167,17 @@ class _Pair:
         return seeds or {"yaw 0": np.eye(4)}
 
     def align(self, seeds: dict[str, np.ndarray]) -> Verification:
-        """Every seed through the coarse stages on the coarse clouds, the best (by fitness) through the final stage."""
+        """The best seed (by coarse fitness after seed_iterations, when there are several) through the coarse stages on
+        the coarse clouds, then the final stage on the full clouds."""
         c = self.config
-        coarse = {name: _icp(self.coarse_source, self.coarse_target, init, c.icp_correspondence_m, c)
-                  for name, init in seeds.items()}
-        best = max(coarse, key=lambda name: (coarse[name].fitness, -coarse[name].inlier_rmse))
-        final = _icp(self.source, self.target, np.array(coarse[best].transformation), (c.max_correspondence_m,), c)
+        best = next(iter(seeds))
+        if len(seeds) > 1:
+            first = c.icp_correspondence_m[:1]
+            screened = {name: _icp(self.coarse_source, self.coarse_target, init, first, c, c.seed_iterations)
+                        for name, init in seeds.items()}
+            best = max(screened, key=lambda name: (screened[name].fitness, -screened[name].inlier_rmse))
+        coarse = _icp(self.coarse_source, self.coarse_target, seeds[best], c.icp_correspondence_m, c, c.icp_iterations)
+        final = _icp(self.source, self.target, np.array(coarse.transformation), (c.max_correspondence_m,), c, c.icp_iterations)
         return self.judge(np.array(final.transformation), final, best)
 
     def judge(self, T: np.ndarray, final: reg.RegistrationResult, seed: str) -> Verification:
@@ -246,10 +254,11 @@ def _ransac(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, co
 
 
 def _icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
-         distances_m: tuple[float, ...], config: VerificationConfig) -> reg.RegistrationResult:
+         distances_m: tuple[float, ...], config: VerificationConfig, iterations: int) -> reg.RegistrationResult:
     """Point-to-plane ICP from init, one stage per max correspondence distance, each from the previous result."""
     T = np.asarray(init, dtype=np.float64)
-    criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=config.icp_relative_change,
+                                          relative_rmse=config.icp_relative_change, max_iteration=iterations)
     result = None
     for distance in distances_m:
         result = reg.registration_icp(source, target, distance, T, reg.TransformationEstimationPointToPlane(), criteria)
