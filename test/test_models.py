@@ -111,11 +111,12 @@ def test_a_few_optimiser_steps_lower_a_triplet_loss(sim_scans):
         optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
 
         def loss() -> torch.Tensor:
+            """A soft triplet loss: never exactly zero, so it can always be lowered."""
             d = model.embed(inputs)
             positive = (d[0] - d[1]).norm() + (d[2] - d[3]).norm()
             negative = (d[0] - d[2]).norm() + (d[1] - d[3]).norm()
             scale = d.norm(dim=1).mean().detach() + 1e-6
-            return torch.relu(scale + positive - negative)
+            return torch.nn.functional.softplus((positive - negative) / scale)
 
         first = float(loss())
         for _ in range(8):

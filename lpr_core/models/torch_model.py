@@ -149,9 +149,11 @@ class TorchDescriptorModel(DescriptorModel):
         self.sidecar_info = {}
 
     def sidecar(self, info: dict[str, Any] | None = None) -> dict[str, Any]:
-        """What the checkpoint's JSON sidecar records: identity, then `info` (training command, data, metrics...)."""
-        return {"model": self.name, "params": asdict(self.params), "preprocessing": asdict(self.preprocessing),
-                "preprocessing_hash": self.preprocessing.digest(), **(info or {})}
+        """What the checkpoint's JSON sidecar records: identity, then `info` (training command, data, metrics...).
+        Values are as JSON gives them back (tuples as lists), so a loaded sidecar compares equal."""
+        identity = {"model": self.name, "params": asdict(self.params), "preprocessing": asdict(self.preprocessing),
+                    "preprocessing_hash": self.preprocessing.digest()}
+        return {**json.loads(json.dumps(identity)), **(info or {})}
 
     def save_checkpoint(self, path: str | Path, info: dict[str, Any] | None = None) -> None:
         """Write the state dict and its JSON sidecar, each atomically (temporary file, then rename)."""
