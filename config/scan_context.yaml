@@ -23,6 +23,7 @@
     queue_size: 5                   # node only: scans waiting for the worker; beyond it the oldest are dropped
     diagnostics_period_s: 1.0       # node only: /diagnostics rate
     sync_wait_s: 0.2                # node only: wait up to this long for the odometry (and image) stamped after a scan
+    map_frame: map                  # node only: frame of the stored poses, for ~/relocalization into an earlier session
     preprocessing:
       min_range_m: 0.0
       max_range_m: 80.0             # also the Scan Context radius

@@ -24,7 +24,7 @@ if TYPE_CHECKING:
     from lpr_core.verify import VerificationConfig
 
 # Parameters of the live node only (queueing, diagnostics): `lpr replay` reads the same files and skips them.
-NODE_PARAMS: dict[str, Any] = {"queue_size": 5, "diagnostics_period_s": 1.0, "sync_wait_s": 0.2}
+NODE_PARAMS: dict[str, Any] = {"queue_size": 5, "diagnostics_period_s": 1.0, "sync_wait_s": 0.2, "map_frame": "map"}
 NESTED = ("preprocessing", "icp", "model_params")  # DetectorConfig fields filled from dotted namespaces
 
 

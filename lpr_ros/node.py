@@ -76,6 +76,7 @@ class LoopClosureNode(Node):
         params = self._declare_parameters()
         self.config = DetectorConfig.from_params(params)
         self.queue_size, diagnostics_period_s, self.sync_wait_s = _node_params(params)
+        self.map_frame = str(params["map_frame"])
         self.detector, note = LoopClosureDetector.open(self.config, warn=self.get_logger().warning)
         if note:
             self.get_logger().warning(note)
@@ -122,7 +123,7 @@ class LoopClosureNode(Node):
         --params-file values override them. Numbers accept int or float (dynamic typing)."""
         loose = ParameterDescriptor(dynamic_typing=True)
         model = str(self.declare_parameter("model", DetectorConfig.model, loose).value)
-        defaults = {**model_defaults(model), **NODE_PARAMS}
+        defaults = {**NODE_PARAMS, **model_defaults(model)}  # the params file's node settings win
         defaults.pop("model", None)
         params: dict[str, Any] = {"model": model}
         for name, default in defaults.items():
@@ -251,7 +252,7 @@ class LoopClosureNode(Node):
 
         pose, covariance = relocalization_pose(match_pose, loop.T_match_query, loop.covariance)
         msg = PoseWithCovarianceStamped()
-        msg.header.frame_id = self.inputs.odom_frame or "map"  # the stored poses' frame: the odometry's
+        msg.header.frame_id = self.map_frame  # the frame the earlier session's poses were stored in
         msg.header.stamp.sec, msg.header.stamp.nanosec = ns_to_stamp(loop.query_stamp_ns)
         p, q = pose
         msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = (float(v) for v in p)
