@@ -1,8 +1,9 @@
 """MPOE-Net (Tang, Ye, Zhang: Multi-scale Point Octree Encoding Network for point cloud place recognition).
 
-    4096 normalised points, reordered once per scan so that the first 2048 are their FPS order (to_tensors)
-    4 x [ PointOE: the first m_i points (2048/1024/512/256) of the previous stage's points; per point the nearest
-          and the farthest neighbour within r_i (0.1/0.1/0.25/0.5) in each of the 8 octants (empty octant: itself);
+    4096 normalised points, reordered once per scan so that the first m_1 are their FPS order (to_tensors)
+    4 x [ PointOE: the first m_i points (paper 2048/1024/512/256; CPU default 1024/512/256/128) of the previous
+          stage's points; per point the nearest and the farthest neighbour within r_i (0.1/0.1/0.25/0.5) in each of
+          the 8 octants (empty octant: itself), among the previous stage's points or the stage's own sample;
           each branch: (relative xyz ++ features) over the 8 octants, three convs kernel (1,2) stride (1,2)
           (8 -> 4 -> 2 -> 1: x, then y, then z); concat the two branches -> conv (1,2) -> C_i (64/128/256/512)
           -> grouped offset attention (G=8) ]                                        = F_1 .. F_4
@@ -12,14 +13,15 @@
 Tags in Params: [P] the paper; [R] reference code (SOE-Net, Yan-Xia/SOE-Net: same authors' lineage, PointOE and
 the loss; PointSIFT; PCT for the offset attention's LBR); [C] our choice. The paper gives no widths for the
 PointOE convs, the propagation MLPs or the NetVLAD heads: the CPU default (config/mpoe_net.yaml) sizes them to
-a <= 10 MB checkpoint and the 100 ms per-scan budget; config/mpoe_net_paper.yaml is the paper-size variant.
+a <= 10 MiB checkpoint and the 100 ms per-scan budget; config/mpoe_net_paper.yaml is the paper-size variant.
 
 Descriptors are L2-normalised (L2 distance in [0, 2]) [R SOE-Net l2_normalize]. The network takes normalised
 points (preprocessing.normalize: true) whose first stage_points[0] rows are in FPS order.
 
 Training (not here; the training issue): hardest-positive/hardest-negative quadruplet loss [P, R SOE-Net
 HPHN_quadruplet_loss], margin 0.5, squared L2 distances; 1 query, 2 positives, 14 negatives (+1 other negative);
-Adam, lr 1e-4 halved every 5 epochs, 30 epochs.
+Adam, lr 1e-4 halved every 5 epochs, 30 epochs [P]; SOE-Net [R] trains on randomly rotated tuples and mines hard
+negatives (the 5 hardest of 4000 sampled negatives per query, from cached descriptors).
 """
 
 from __future__ import annotations
