@@ -159,3 +159,8 @@ def test_report_prints_the_realism_table_and_draws_the_scans(real_data: Path, tm
     assert "KITTI" in text and (tmp_path / "report" / "realism.md").read_text().startswith("# Simulator realism")
     assert (tmp_path / "report" / "realism.png").read_bytes()[:4] == b"\x89PNG"
     assert not (tmp_path / "report" / "bag").exists()
+
+
+def test_out_dir_is_required_without_report(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", "--scans", "2"]) == 2
+    assert "OUT_DIR is required" in capsys.readouterr().err

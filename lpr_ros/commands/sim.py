@@ -166,7 +166,7 @@ def summary(drive: Drive, stats: BagWriteStats, storage: str, out_dir: Path, win
               f"params.yaml sets exclusion_window_s: {window_s:g} (the node's default 30 s window suits longer drives)")
     return (
         f"lpr sim: {len(drive)} {c.sensor} scans{' with camera images' if c.camera else ''} along the {c.trajectory} route "
-        f"(seed {c.seed}), {drive.path_length_m:.0f} m driven in {drive.duration_s:.0f} s from stamp "
+        f"(seed {c.seed}), {drive.path_length_m:.0f} m driven in {drive.duration_s:.1f} s from stamp "
         f"{drive.stamps_ns[0] / 1e9:.1f}. Ground truth: {int(mask.sum())} revisit frames in {len(segments)} segment(s) "
         f"[{shown}] (within {protocol.tp_radius_m:g} m of a scan more than {protocol.exclusion_window_s:g} s older). "
         f"Odometry strays up to {drift:.1f} m from ground truth ({100 * drift / max(drive.path_length_m, 1e-9):.1f} % of "
