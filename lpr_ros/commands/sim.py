@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start-stamp", metavar="SECONDS", default=None,
                         help=f"stamp of the first scan in seconds (default {defaults.start_stamp_ns / 1e9:.0f}); a later "
                              "start is a second session of the same streets, with its own noise and traffic")
-    parser.add_argument("--moving-cars", type=int, default=defaults.moving_cars,
+    parser.add_argument("--moving-cars", type=int, default=defaults.moving_cars, metavar="N",
                         help="other cars driving the streets near the route (default %(default)s)")
     parser.add_argument("--intensity-scale", type=float, choices=INTENSITY_SCALES, default=defaults.intensity_max,
                         help="full scale of the published intensity: 1 (KITTI), 255 (Velodyne), 65535 (Ouster) "
