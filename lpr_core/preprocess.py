@@ -158,8 +158,7 @@ def voxel_downsample(points: np.ndarray, intensity: np.ndarray | None, voxel: fl
     extent = cells.max(axis=0) + 1
     keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]  # one int64 per cell: a 1-D unique is fast
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3), dtype=np.float64)
-    np.add.at(sums, inverse, points)
+    sums = np.column_stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts)) for k in range(3)])
     out = (sums / counts[:, None]).astype(np.float32)
     if intensity is None:
         return out, None
