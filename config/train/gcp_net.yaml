@@ -1,0 +1,18 @@
+# Training of GCP-Net for `lpr train --model gcp_net` (the architecture and preprocessing: config/gcp_net.yaml).
+# Simulated drives only (the shipped checkpoint must not be trained on KITTI/MulRan, CC BY-NC-SA): three sensors,
+# randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
+model: gcp_net
+data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
+validation: ["sim:900:hdl64"]     # held out: another world, never trained on
+sim: {scans: 500, camera: false, randomize: true}
+positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
+negative_m: 20.0                  # ... different beyond 20 m
+batch_size: 16
+pairs_per_anchor: 1
+epochs: 8
+lr: 0.001                         # [C] the paper's 5e-6 suits its 20-epoch Oxford schedule, not a 60-minute CPU budget
+weight_decay: 0.0001
+time_budget_min: 60
+validation_window_s: 10.0
+loss: {name: lazy_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] alpha 0.5, beta 0.2
+augment: {rotation_deg: 180.0}    # full yaw: reverse revisits

@@ -1,0 +1,18 @@
+# Training of MPOE-Net for `lpr train --model mpoe_net` (the architecture and preprocessing: config/mpoe_net.yaml).
+# Simulated drives only (the shipped checkpoint must not be trained on KITTI/MulRan, CC BY-NC-SA): three sensors,
+# randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
+model: mpoe_net
+data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
+validation: ["sim:900:hdl64"]     # held out: another world, never trained on
+sim: {scans: 500, camera: false, randomize: true}
+positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
+negative_m: 20.0                  # ... different beyond 20 m
+batch_size: 16
+pairs_per_anchor: 1
+epochs: 8
+lr: 0.001                         # [C] the paper: Adam 1e-4 halved every 5 of 30 epochs; a 60-minute CPU budget needs more
+weight_decay: 0.0001
+time_budget_min: 60
+validation_window_s: 10.0
+loss: {name: hard_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] SOE-Net margin 0.5; second [C]
+augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
