@@ -43,6 +43,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     sim: dict[str, Any] = field(default_factory=dict)  # options of sim: specs (scans, camera, randomize, spacing)
+    validation_sim: dict[str, Any] = field(default_factory=dict)  # ... overridden for the validation specs
 
     def __post_init__(self) -> None:
         if self.loss.name not in LOSSES:
@@ -58,11 +59,13 @@ class TrainConfig:
         loss = from_values(LossConfig, values.pop("loss", {}) or {}, "loss")
         augment = AugmentConfig.from_dict(values.pop("augment", {}) or {})
         sim = values.pop("sim", {}) or {}
-        return from_values(cls, values, "train", base=cls(loss=loss, augment=augment, sim=dict(sim)))
+        validation_sim = values.pop("validation_sim", {}) or {}
+        return from_values(cls, values, "train", base=cls(loss=loss, augment=augment, sim=dict(sim),
+                                                          validation_sim=dict(validation_sim)))
 
-    def data_options(self) -> dict[str, dict[str, Any]]:
-        """Per-source options for lpr_core.datasets.open_dataset."""
-        return {"sim": dict(self.sim)}
+    def data_options(self, validation: bool = False) -> dict[str, dict[str, Any]]:
+        """Per-source options for lpr_core.datasets.open_dataset (of the training or the validation specs)."""
+        return {"sim": {**self.sim, **(self.validation_sim if validation else {})}}
 
 
 def train_config_path(model: str) -> Path:

@@ -99,9 +99,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
 
         model.torch_device = torch_device(device)
         model.network.to(model.torch_device)
-    options = config.data_options()
-    train_seqs = open_datasets(list(config.data), options=options)
-    val_seqs = open_datasets(list(config.validation), options=options)
+    train_seqs = open_datasets(list(config.data), options=config.data_options())
+    val_seqs = open_datasets(list(config.validation), options=config.data_options(validation=True))
     index = PlaceIndex(train_seqs, config.positive_m, config.negative_m, config.max_positive_gap_s, config.min_positive_gap_s)
     cache = PreparedCache(cache_root or default_cache_root(), model)
     _prepare_all(cache, train_seqs + val_seqs, progress)
