@@ -10,6 +10,10 @@ Rule for per-point time (Scan.time is float32 seconds relative to the header sta
   be nanoseconds since the epoch (livox_ros_driver2 `timestamp`, float64 ns);
 - a field whose largest value exceeds ABSOLUTE_TIME_AFTER_S (in seconds, after the unit above) holds absolute
   times: the header stamp is subtracted. No sweep lasts 1e6 s, and no absolute stamp is that small.
+- a time that is NaN or inf is 0 (the stamp), and times are clipped to +-ABSOLUTE_TIME_AFTER_S, so deskewing and
+  odometry waits never meet a value they cannot turn into nanoseconds.
+Rings come out as uint16: a NaN, inf or out-of-range ring value (float or integer field) is 0. Intensity is float32
+as declared (NaN/inf kept). None of these casts warns.
 """
 
 from __future__ import annotations
@@ -133,19 +137,44 @@ def records_to_scan(records: np.ndarray, stamp_ns: int, frame_id: str) -> Scan:
         values = np.asarray(records[role]).reshape(-1)
         if dropped:
             values = values[valid]
-        optional[role] = relative_time_s(values, stamp_ns) if role == "time" else values.astype(dtype)
+        if role == "time":
+            optional[role] = relative_time_s(values, stamp_ns)
+        elif role == "ring":
+            optional[role] = ring_values(values)
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 becomes inf, as it should
+                optional[role] = values.astype(dtype)
     return Scan(points=points, stamp_ns=int(stamp_ns), frame_id=str(frame_id), dropped_invalid=dropped, **optional)
+
+
+def ring_values(values: np.ndarray) -> np.ndarray:
+    """Ring numbers as uint16; NaN, inf and values outside 0..65535 become 0 (without a cast warning)."""
+    if values.dtype.kind == "f":
+        with np.errstate(invalid="ignore"):
+            usable = np.isfinite(values) & (values >= 0) & (values <= np.iinfo(np.uint16).max)
+        return np.where(usable, values, 0).astype(np.uint16)
+    if not np.can_cast(values.dtype, np.uint16):  # int8, int16, (u)int32, (u)int64: negative or too large is 0
+        values = np.where((values >= 0) & (values <= np.iinfo(np.uint16).max), values, 0)
+    return values.astype(np.uint16)
 
 
 def relative_time_s(values: np.ndarray, stamp_ns: int) -> np.ndarray:
     """Per-point times in their field's unit -> float32 seconds relative to the stamp (rule in the module docstring)."""
-    peak = float(np.max(np.abs(values), initial=0.0, where=np.isfinite(values)))
-    if values.dtype.kind in "iu":
-        if peak * 1e-9 > ABSOLUTE_TIME_AFTER_S:
-            return ((values.astype(np.int64) - int(stamp_ns)) * 1e-9).astype(np.float32)
-        return (values * 1e-9).astype(np.float32)
-    if peak > FLOAT_TIME_NANOSECONDS_AFTER:
-        return ((values.astype(np.float64) - float(stamp_ns)) * 1e-9).astype(np.float32)
-    if peak > ABSOLUTE_TIME_AFTER_S:
-        return (values.astype(np.float64) - int(stamp_ns) * 1e-9).astype(np.float32)
-    return values.astype(np.float32)
+    finite = np.isfinite(values)
+    peak = float(np.max(np.abs(values), initial=0.0, where=finite))
+    with np.errstate(over="ignore", invalid="ignore"):
+        if values.dtype.kind in "iu":
+            if peak * 1e-9 > ABSOLUTE_TIME_AFTER_S and peak <= np.iinfo(np.int64).max:  # exact integer difference
+                seconds = (values.astype(np.int64) - int(stamp_ns)) * 1e-9
+            elif peak * 1e-9 > ABSOLUTE_TIME_AFTER_S:  # beyond int64: no real stamp, any answer is clipped below
+                seconds = (values.astype(np.float64) - float(stamp_ns)) * 1e-9
+            else:
+                seconds = values * 1e-9
+        elif peak > FLOAT_TIME_NANOSECONDS_AFTER:
+            seconds = (values.astype(np.float64) - float(stamp_ns)) * 1e-9
+        elif peak > ABSOLUTE_TIME_AFTER_S:
+            seconds = values.astype(np.float64) - int(stamp_ns) * 1e-9
+        else:
+            seconds = values.astype(np.float64)
+        seconds = np.clip(np.where(finite, seconds, 0.0), -ABSOLUTE_TIME_AFTER_S, ABSOLUTE_TIME_AFTER_S)
+    return seconds.astype(np.float32)
