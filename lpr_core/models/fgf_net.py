@@ -18,7 +18,12 @@ G_h = sigmoid(phi_h([F_v; E_H])), F_p^H = F_p + Agg(G_h * Z_H); G_l = sigmoid(ph
 F_v^L = F_v + Agg(G_l * Z_L); fused = F_p^H + F_v^L. phi is one 1x1 conv (C+1 -> C) and the gate is one value per
 channel and point, shared along the band [C], so Agg(G * Z) = G * Agg(Z); Agg is the mean over the band [C].
 
-Parameters: 0.21M at the defaults (paper: 0.22M). Tags as in models.md: [P] paper, [R] reference code, [C] choice.
+Parameters: 212,145 at the defaults (paper: 0.22M). Tags as in models.md: [P] paper, [R] reference code, [C] choice.
+
+Cost on this 2-core CPU (KITTI 00/000000, batch 1, one thread, CPU time while other jobs loaded the machine):
+preprocessing ~65 ms, FPS 4096 -> 1024 ~10 ms, network ~50 ms: voxel branch 12 (mostly the 5^3 conv's kernel map),
+stage 1 30 (kNN 7, EdgeConv 6, FGFM 11, FTU 4, transformer 2), stage 2 14 (per-op overheads at 256 points),
+upsampling, head and GeM 5. Neighbourhood tensors are worked a cache-sized chunk of points at a time.
 """
 
 from __future__ import annotations

@@ -3,19 +3,19 @@
 A batch of point clouds becomes a set of occupied voxels: integer coordinates (batch, x, y, z), one feature row each.
 Every voxel coordinate is packed into one int64 key (a perfect hash: 16 bits per axis, the batch index above them)
 and the voxels are kept sorted by key. A sparse convolution builds its kernel map (for each output voxel and kernel
-offset, the input voxel there, if any) by looking coordinates up in a dense int32 table over each batch element's
-bounding box (one gather per lookup), or, where that table would be too big, by binary search among the sorted
-keys (`torch.searchsorted`); then it gathers the input rows it names and multiplies them by that offset's weight
-matrix; the per-offset products are summed. Done at once: the gathered rows form a (V_out, offsets x C_in) im2col
-array (a zero row where no voxel is) multiplied by the (offsets x C_in, C_out) stacked weights. Everything runs on CPU or CUDA.
+offset, the input voxel there, if any) by looking coordinates up in a dense table of voxel rows over each batch
+element's bounding box (one gather per lookup), or, where that table would be too big, by binary search among the
+sorted keys (`torch.searchsorted`). It then gathers the input rows the map names and multiplies each by its offset's
+weight matrix, summing over offsets; done at once, the gathered rows form a (V_out, offsets x C_in) im2col array (a
+zero row where no voxel is) multiplied by the (offsets x C_in, C_out) stacked weights. CPU or CUDA.
 
 Coordinates follow MinkowskiEngine: a tensor at stride s holds coordinates that are multiples of s; a stride-2
 convolution outputs at floor(c / 2s) * 2s and gathers inputs at u + s * o for kernel offsets o in [-r, r]^3, which
 equals a dense `conv3d(stride=2, padding=r)` at the occupied outputs. Kernel sizes are odd.
 
-Cost on a 2-core CPU (2,600 voxels of a KITTI scan, 5^3 kernel, 41k pairs): the table ~2 ms, the binary search
-~9 ms even with offsets that differ only in z sharing one search (z-neighbours have consecutive keys, so a z-run's
-matches are the keys between two searches: k^2 searches instead of k^3 per voxel).
+Cost here (one thread, 2,600 voxels of a KITTI scan, 5^3 kernel, 41k pairs): the table ~4 ms of CPU, the binary
+search ~9 ms even with offsets that differ only in z sharing one search (z-neighbours have consecutive keys, so a
+z-run's matches are the keys between two searches: k^2 searches instead of k^3 per voxel).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ AXIS_SPAN = 1 << AXIS_BITS
 AXIS_OFFSET = AXIS_SPAN // 2  # coordinates are stored as c + AXIS_OFFSET, so they may be negative
 MAX_COORDINATE = AXIS_OFFSET // 2  # |quantised coordinate| limit: room left for kernel offsets at coarse strides
 MAX_BATCH = 1 << (63 - 3 * AXIS_BITS)
-TABLE_LIMIT = 1 << 25  # kernel maps use a dense lookup table of at most this many int32 entries (128 MB), else search
+TABLE_LIMIT = 1 << 25  # kernel maps use a dense lookup table of at most this many int64 entries (256 MB), else search
 KernelMapMethod = Literal["auto", "table", "search"]
 
 
