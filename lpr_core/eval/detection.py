@@ -1,0 +1,90 @@
+"""The node's detector (descriptor stage + geometric verification) over pose-labelled sequences, scored like the
+live node would be: what it accepted, against the data's poses.
+
+Each scan's pose (ground truth, or the sequence's estimated poses) is handed to the detector as its odometry, so
+keyframes carry poses (for relocalization) and the odometry keyframe policy applies; `sessions` runs the sequences
+one after the other as separate sessions of one database (a second recording of the same place), so loops into the
+first session are relocalizations. A loop is true within tp_m of its match by the poses, false beyond fp_m.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lpr_core.config import DetectorConfig
+from lpr_core.datasets.base import PlaceSequence
+from lpr_core.detector import LoopClosureDetector
+from lpr_core.loops import LoopCandidate
+from lpr_core.queueing import PoseBuffer
+
+
+@dataclass
+class DetectionScores:
+    true_loops: int = 0
+    false_loops: int = 0
+    ignored: int = 0  # between tp_m and fp_m
+    rejected_true: int = 0  # candidates verification rejected whose match was true
+    rejected_false: int = 0  # ... whose match was false
+    queries: int = 0  # keyframes processed
+    relocalized: int = 0  # keyframes of a later session with a true loop into an earlier one
+    later_session_keyframes: int = 0
+    seconds_per_scan: list[float] = field(default_factory=list)
+
+    @property
+    def precision(self) -> float:
+        reported = self.true_loops + self.false_loops
+        return self.true_loops / reported if reported else float("nan")
+
+    def text(self) -> str:
+        ms = np.median(self.seconds_per_scan) * 1e3 if self.seconds_per_scan else float("nan")
+        reloc = (f", {self.relocalized} of {self.later_session_keyframes} later-session keyframes relocalized"
+                 if self.later_session_keyframes else "")
+        return (f"{self.true_loops} true / {self.false_loops} false loops ({self.ignored} in the band), precision "
+                f"{self.precision:.3f}; verification rejected {self.rejected_true} true and {self.rejected_false} false "
+                f"candidates; {self.queries} keyframes, {ms:.1f} ms/scan median{reloc}")
+
+
+def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence], sessions: bool = False,
+                     tp_m: float = 3.0, fp_m: float = 20.0) -> tuple[DetectionScores, list[LoopCandidate]]:
+    """Run one detector over the sequences in order (one database), and score every judged candidate."""
+    detector = LoopClosureDetector(config)
+    positions: dict[int, np.ndarray] = {}  # keyframe id -> position (in the shared frame of the sequences' group)
+    session_of: dict[int, int] = {}
+    scores = DetectionScores()
+    judged: list[LoopCandidate] = []
+    for n, sequence in enumerate(sequences):
+        if n and sessions:
+            detector.database.start_new_session()
+        odometry = PoseBuffer(max_gap_ns=0)
+        for i in range(len(sequence)):
+            scan = sequence.scan(i)
+            odometry.add(scan.stamp_ns, sequence.poses[i])
+            t0 = time.perf_counter()
+            result = detector.process(scan, odometry)
+            scores.seconds_per_scan.append(time.perf_counter() - t0)
+            if result.keyframe_id is None:
+                continue
+            scores.queries += 1
+            positions[result.keyframe_id] = sequence.positions[i]
+            session_of[result.keyframe_id] = detector.database.session
+            later = sessions and n > 0
+            scores.later_session_keyframes += later
+            relocalized = False
+            for c in result.candidates:
+                gap = float(np.linalg.norm(positions[c.query_id] - positions[c.match_id]))
+                true, false = gap <= tp_m, gap > fp_m
+                if c.accepted:
+                    scores.true_loops += true
+                    scores.false_loops += false
+                    scores.ignored += not (true or false)
+                    relocalized |= true and later and session_of[c.match_id] < session_of[c.query_id]
+                elif np.isfinite(c.fitness):  # judged by verification (not merely ranked below the accepted one)
+                    scores.rejected_true += true
+                    scores.rejected_false += false
+                judged.append(c)
+            scores.relocalized += relocalized
+    return scores, judged

@@ -1,0 +1,49 @@
+"""`lpr detect DATA... [--params FILE] [--model NAME] [-p NAME=VALUE ...] [--sessions] [--out FILE.csv]`.
+
+The node's detector (descriptor candidates + ICP verification, the node's defaults) over pose-labelled data
+(npz sequences, KITTI sequence folders, PCD folders with poses, sim:SEED specs, bags), with each scan's pose as
+its odometry, scored against those poses: true loops within 3 m, false beyond 20 m, and what verification rejected.
+`--sessions` runs the DATA one after another as sessions of one database and counts relocalizations; an npz
+sequence split in two (`--split`) makes two sessions of one real place.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "run the node's detector over pose-labelled sequences and score its loops (and relocalizations) against the poses"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data", nargs="+", metavar="DATA",
+                        help="data specs (lpr_core.datasets): npz, KITTI folder, sim:SEED, ...")
+    parser.add_argument("--params", help="ROS 2 params-file, as given to the node")
+    parser.add_argument("--model", help="descriptor model (default: the params file's, else scan_context)")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE", help="override one parameter")
+    parser.add_argument("--sessions", action="store_true", help="each DATA is a later session of the same place")
+    parser.add_argument("--split", action="store_true", help="npz DATA: its first and second halves as two sessions")
+    parser.add_argument("--out", help="CSV of every judged candidate (as lpr replay writes it)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from lpr_core.config import load_detector_config
+    from lpr_core.datasets.base import open_dataset
+    from lpr_core.eval.detection import detect_sequences
+    from lpr_ros.replay import write_candidates_csv
+
+    config = load_detector_config(args.params, args.model, args.param)
+    sequences = []
+    for spec in args.data:
+        if args.split:
+            halves = [open_dataset(spec, options={"npz_sequence": {"split": half}}) for half in ("first", "second")]
+            sequences += [s for half in halves for s in half]
+        else:
+            sequences += open_dataset(spec)
+    scores, judged = detect_sequences(config, sequences, sessions=args.sessions or args.split)
+    names = ", ".join(s.name for s in sequences)
+    print(f"{config.model} (verification {config.verification}, threshold {config.distance_threshold:g}) on {names}:")
+    print(scores.text())
+    if args.out:
+        write_candidates_csv(args.out, judged)
+        print(f"wrote {len(judged)} judged candidates to {args.out}")
+    return 0
