@@ -132,6 +132,26 @@ class LoopClosureDetector:
             preprocessing_hash=self.model.schema_digest(),
         )
 
+    # What a database is built with: a runtime change of these would mix descriptors, clouds or files.
+    FIXED_AT_START = ("model", "checkpoint", "device", "num_threads", "preprocessing", "model_params", "database_path",
+                      "database_index", "verification", "camera_slop_s", "camera_extrinsic", "lidar_extrinsic")
+
+    def reconfigure(self, config: DetectorConfig) -> None:
+        """Adopt a validated config between two scans: threshold, top_k, exclusion window, keyframe policy (its count
+        and last keyframe pose kept), novelty, loop rate, min_points and the ICP thresholds. ConfigError when it
+        changes what the database is built with (FIXED_AT_START, icp.voxel_size_m)."""
+        changed = [name for name in self.FIXED_AT_START if getattr(config, name) != getattr(self.config, name)]
+        old_voxel, new_voxel = (c.verification_config().voxel_size_m for c in (self.config, config))
+        if old_voxel != new_voxel:
+            changed.append("icp.voxel_size_m")
+        if changed:
+            raise ConfigError(f"{', '.join(changed)} cannot change while running: the keyframe database is built with them")
+        threshold = distance_threshold(config, self.model)
+        verification = config.verification_config() if config.verification == "icp" else None
+        policy = KeyframePolicy(config)
+        policy.count, policy.last_pose = self.policy.count, self.policy.last_pose
+        self.config, self.threshold, self.verification, self.policy = config, threshold, verification, policy
+
     def save(self, path: str | None = None) -> None:
         """Write the database atomically to path (default: config.database_path)."""
         target = path or self.config.database_path
