@@ -5,7 +5,8 @@ scans 58-110 m apart in 00 and first scans of different sequences. The yaw hint 
 gives it. Clouds are downsampled once (the stored keyframe clouds); each pair is verified `repeat` times. `accepted`
 is the share accepted, `right` the share within 0.2 m of the ground-truth distance (KITTI's poses are in the camera
 frame: distances compare, axes do not). Rows are skipped (n = 0) without the real data. open3d uses OpenMP: the
-`threads` column is OMP_NUM_THREADS (unset: every core).
+`threads` column is OMP_NUM_THREADS (unset: every core); cpu_p50_ms / cpu_p90_ms are the process's CPU time per
+call, which a shared machine's load does not inflate the way it does wall time.
 """
 
 from __future__ import annotations
@@ -96,19 +97,22 @@ def run(options: BenchOptions) -> list[BenchRow]:
     ]
     rows = []
     for case, pairs, hinted, case_config in cases:
-        seconds, accepted, right_pose = [], 0, 0
+        seconds, cpu, accepted, right_pose = [], [], 0, 0
         for a, b in pairs:
             query, match = kitti.cloud(*a), kitti.cloud(*b)
             hint = _scan_context_yaw(model, query, match) if hinted else None
             for _ in range(repeat):
+                cpu_start = time.process_time()
                 result = verify_candidate(query, match, case_config, yaw_hint=hint)
+                cpu.append(time.process_time() - cpu_start)
                 seconds.append(result.seconds)
             accepted += result.accepted
             moved = float(np.linalg.norm(result.T_match_query[:3, 3]))
             right_pose += result.accepted and abs(moved - kitti.distance(a, b)) < 0.2
         rows.append(BenchRow(SUITE, case, Timing.from_seconds(seconds),
                              {"pairs": len(pairs), "accepted": accepted / len(pairs), "right": right_pose / len(pairs),
-                              "threads": threads}))
+                              "cpu_p50_ms": float(np.percentile(cpu, 50) * 1e3),
+                              "cpu_p90_ms": float(np.percentile(cpu, 90) * 1e3), "threads": threads}))
     raw = kitti.read_bin(root / "00" / "velodyne" / "000000.bin").points
     down_s = []
     for _ in range(5 * repeat):
