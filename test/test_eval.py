@@ -1,0 +1,141 @@
+"""`lpr eval` on real KITTI frames, a short simulated loop and a PointNetVLAD fixture: the table and plots are
+written, Scan Context finds consecutive frames with its own distance, the histogram baseline works, MapClosures
+runs on a simulated sequence and is skipped, with its reason, where scans are not consecutive."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lpr_core.datasets.base import open_dataset
+from lpr_core.datasets.cache import PreparedCache
+from lpr_core.eval.baselines import map_closures_sequence
+from lpr_core.eval.report import write_report
+from lpr_core.eval.runner import MAP_CLOSURES, REFERENCE, EvalConfig, build_methods, describe, distance_matrix, evaluate
+from lpr_ros.commands import eval as eval_command
+
+HISTOGRAM = f"histogram ({REFERENCE} input)"
+
+
+def test_kitti_frames_scan_context_and_histogram_find_consecutive_frames(real_data: Path, tmp_path: Path) -> None:
+    spec = str(real_data / "kitti_odometry" / "sequences")
+    config = EvalConfig(data=(spec,), retrieval_m=10.0, timing_scans=2)
+    results = evaluate(config, progress=False, cache_root=tmp_path / "cache")
+    label = results.datasets[0].label
+    assert results.datasets[0].retrieval_mode == "leave-one-out"  # five sequences, five groups
+    sc = results.figure(REFERENCE, label)
+    assert sc.ar1 == 1.0 and sc.recall_at_n[0] == 1.0  # every frame's nearest is a frame of its own place
+    assert sc.f1_max is None  # no revisit older than 30 s among these frames
+    assert sc.ms_per_scan is not None and sc.ms_per_scan > 0
+    histogram = results.figure(HISTOGRAM, label)
+    assert histogram.ar1 is not None and histogram.ar1 >= 0.9
+    mc = results.figure(MAP_CLOSURES, label)
+    assert "skipped kitti:sequences/00: not consecutive scans (74.2 m between scans 4 and 5" in mc.note
+    assert len(mc.per_sequence) == 4 and all(s["maps"] == 1 for s in mc.per_sequence.values())  # 02-08: 5 frames each
+    assert mc.f1_max is None and mc.ms_per_scan > 0  # no revisits to score; its time is still measured
+
+    written = write_report(results, tmp_path / "out")
+    table = (tmp_path / "out" / "results.md").read_text()
+    for method in (REFERENCE, HISTOGRAM, MAP_CLOSURES):
+        assert f"| {method} | {label} |" in table
+    assert "| scan_context | sequences | — | — | 1.000 | 1.000 |" in table
+    stored = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert {f["method"] for f in stored["figures"]} == {REFERENCE, HISTOGRAM, MAP_CLOSURES}
+    assert any(p.name.startswith("recall_at_n_") and p.stat().st_size > 1000 for p in written)
+
+
+def test_scan_context_distances_are_its_column_shift_distance_not_l2(real_data: Path, tmp_path: Path) -> None:
+    sequence = open_dataset(str(real_data / "kitti_odometry" / "sequences" / "00"))[0]
+    model = build_methods(EvalConfig(data=("x",), map_closures=False))[0].model
+    descriptors = describe(model, PreparedCache(tmp_path, model), sequence)
+    d = distance_matrix(model, descriptors)
+    for i, j in ((0, 1), (4, 8), (8, 0)):
+        assert d[i, j] == pytest.approx(float(model.distance(descriptors[i], descriptors[j:j + 1])[0][0]), abs=1e-6)
+    l2 = np.linalg.norm(descriptors[0] - descriptors[1])
+    assert abs(d[0, 1] - l2) > 0.1 and d.min() >= 0 and d.max() <= 1.0  # 1 - cosine, not metres of height
+    np.testing.assert_allclose(d, d.T)
+
+
+def test_simulated_loop_scan_context_and_histogram_close_the_loop(tmp_path: Path) -> None:
+    config = EvalConfig(data=("sim:0:vlp16:loop",), exclusion_window_s=5.0, timing_scans=3, map_closures=False,
+                        data_options={"sim": {"scans": 100, "spacing": 2.0, "camera": False}})
+    results = evaluate(config, progress=False, cache_root=tmp_path / "cache")
+    label = results.datasets[0].label
+    sc = results.figure(REFERENCE, label)
+    name, = sc.per_sequence
+    assert sc.per_sequence[name]["revisits"] > 5
+    assert sc.f1_max is not None and sc.f1_max > 0.8 and sc.recall_at_1 > 0.8
+    assert sc.ar1 is None  # one sequence: loop closure only
+    histogram = results.figure(HISTOGRAM, label)
+    assert histogram.f1_max is not None and 0.0 <= histogram.f1_max <= 1.0
+    assert histogram.per_sequence[name]["revisits"] == sc.per_sequence[name]["revisits"]
+    written = write_report(results, tmp_path / "out")
+    assert any(p.name.startswith("pr_") and p.stat().st_size > 1000 for p in written)
+
+
+def test_map_closures_builds_local_maps_and_gives_each_scan_one_candidate() -> None:
+    sequence, = open_dataset("sim:1:vlp16:tour", options={"sim": {"scans": 30, "camera": False}})
+    outcome = map_closures_sequence(sequence, map_length_m=5.0, exclusion_window_s=1.0, progress=False)
+    assert outcome.maps >= 5  # ~30 m in local maps of 5 m
+    assert outcome.map_spans[0][0] == 0 and outcome.map_spans[-1][1] == len(sequence)
+    assert all(a[1] - 1 == b[0] for a, b in zip(outcome.map_spans, outcome.map_spans[1:], strict=False))
+    assert outcome.ms_per_scan > 0  # odometry + maps + matching
+    older = (sequence.stamps_ns[None, :] < sequence.stamps_ns[:, None] - 1_000_000_000).any(axis=1)
+    assert np.array_equal(np.isfinite(outcome.distance).sum(axis=1), older.astype(int))  # one candidate per scan
+
+
+def _pointnetvlad_fixture(root: Path) -> None:
+    """Two runs past six places: each place a cloud of its own extent and height; run b sees it again with noise."""
+    rng = np.random.default_rng(1)
+    base = 1_400_000_000_000_000
+    clouds = []
+    for k in range(6):
+        r = (0.15 + 0.12 * k) * np.sqrt(rng.uniform(0, 1, 4096))
+        a = rng.uniform(0, 2 * np.pi, 4096)
+        z = rng.uniform(-0.1, 0.05 + 0.08 * (5 - k), 4096)
+        clouds.append(np.stack([r * np.cos(a), r * np.sin(a), z], axis=1))
+    for run, shift in (("run_a", 0.0), ("run_b", 2.0)):
+        folder = root / run / "pointcloud_20m"
+        folder.mkdir(parents=True)
+        lines = ["timestamp,northing,easting"]
+        for k, cloud in enumerate(clouds):
+            stamp = base + (k + (100 if shift else 0)) * 1_000_000
+            lines.append(f"{stamp},{5735000.0 + 100.0 * k + shift},{620000.0}")
+            noisy = cloud + (rng.normal(0, 0.003, cloud.shape) if shift else 0.0)
+            noisy.astype("<f8").tofile(folder / f"{stamp}.bin")
+        (root / run / "pointcloud_locations_20m.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_lpr_eval_command_on_pointnetvlad_runs_queries_one_run_against_the_other(tmp_path: Path,
+                                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LPR_CACHE_DIR", str(tmp_path / "cache"))
+    _pointnetvlad_fixture(tmp_path / "oxford")
+    parser = argparse.ArgumentParser()
+    eval_command.add_arguments(parser)
+    args = parser.parse_args(["--data", str(tmp_path / "oxford"), "--out", str(tmp_path / "out"), "--timing-scans", "2",
+                              "--data-option", "pointnetvlad.scale_m=25", "--no-progress"])
+    assert eval_command.run(args) == 0
+    stored = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert stored["datasets"][0]["retrieval_mode"] == "runs"
+    figures = {f["method"]: f for f in stored["figures"]}
+    assert figures[REFERENCE]["ar1"] == 1.0 and figures[HISTOGRAM]["ar1"] == 1.0  # every place found in the other run
+    assert len(figures[HISTOGRAM]["recall_at_n"]) == 25
+    assert "not consecutive scans" in figures[MAP_CLOSURES]["note"]  # submaps 100 m apart
+    assert (tmp_path / "out" / "recall_at_n_oxford.png").is_file()
+
+
+def test_untrained_network_and_its_histogram_join_the_table(tmp_path: Path) -> None:
+    root = tmp_path / "oxford"
+    _pointnetvlad_fixture(root)
+    config = EvalConfig(models=("fgf_net",), checkpoints={"fgf_net": "none"}, data=(str(root),), timing_scans=1,
+                        map_closures=False)
+    methods = [m.name for m in build_methods(config)]
+    assert methods == [REFERENCE, "fgf_net (untrained)", "histogram (fgf_net input)"]
+    results = evaluate(config, progress=False, cache_root=tmp_path / "cache")
+    untrained = results.figure("fgf_net (untrained)", "oxford")
+    assert untrained.ar1 is not None and len(untrained.recall_at_n) == 25 and untrained.ms_per_scan > 0
+    assert results.figure("histogram (fgf_net input)", "oxford").ar1 is not None
