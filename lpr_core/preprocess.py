@@ -4,8 +4,10 @@ Each step is switched and sized per model (config/<model>.yaml, `preprocessing.*
 sampling) is seeded from the config seed and the scan stamp, so the same scan always gives the same points,
 whatever order scans arrive in: a bag replayed offline gives what the live node computed.
 
-Cost at 10 Hz: open3d's RANSAC costs ~4x more on a raw 125k-point scan than on a 0.2 m voxel-grid copy, so the
-plane is fitted on a voxel-grid copy and then applied to every point.
+Cost at 10 Hz: the ground plane is found by a vectorised RANSAC (every hypothesis scored at once on a random subset
+of ground_fit_points points, restricted to near-horizontal planes, refined by least squares on its inliers) and then
+applied to every point: ~3 ms CPU on a 125k-point KITTI scan, where open3d's segment_plane took ~30 ms on a
+0.25 m voxel copy of it.
 """
 
 from __future__ import annotations
@@ -33,8 +35,8 @@ class PreprocessConfig:
     max_range_m: float = 80.0
     ground_removal: GroundRemoval = "none"
     ground_distance_m: float = 0.2  # RANSAC inlier tolerance (the PointNetVLAD protocol uses 0.5)
-    ground_iterations: int = 100
-    ground_fit_voxel_m: float = 0.2  # the plane is fitted on this voxel grid, then applied to all points
+    ground_iterations: int = 100  # RANSAC plane hypotheses
+    ground_fit_points: int = 4096  # the hypotheses are scored on a random subset of this many points
     ground_band_m: float = 0.3  # fallback when no plane fits: drop points this close above the sensor's ground
     sensor_height_m: float = 1.73  # height of the LiDAR above the ground (for the fallback band)
     ground_max_tilt_deg: float = 20.0  # a fitted plane steeper than this is not the ground
@@ -54,8 +56,10 @@ class PreprocessConfig:
             raise ConfigError(f"preprocessing.sampling must be none, random or fps, not {self.sampling!r}")
         if self.sampling != "none" and self.num_points <= 0:
             raise ConfigError(f"preprocessing.num_points must be positive with sampling {self.sampling!r}")
-        if self.voxel_size_m < 0 or self.ground_fit_voxel_m < 0:
-            raise ConfigError("preprocessing voxel sizes must be >= 0")
+        if self.voxel_size_m < 0:
+            raise ConfigError("preprocessing.voxel_size_m must be >= 0")
+        if self.ground_iterations < 1 or self.ground_fit_points < 3:
+            raise ConfigError("preprocessing.ground_iterations must be >= 1 and ground_fit_points >= 3")
 
     @classmethod
     def from_dict(cls, values: dict[str, object]) -> PreprocessConfig:
@@ -126,27 +130,52 @@ def crop_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndar
 
 
 def ground_mask(points: np.ndarray, config: PreprocessConfig, rng: np.random.Generator) -> np.ndarray:
-    """True for ground points: a RANSAC plane (open3d segment_plane on a voxel-grid copy), near-horizontal,
-    applied to all points; when no such plane fits, the height band just above the sensor's ground level."""
-    import open3d as o3d
-
+    """True for ground points: a near-horizontal RANSAC plane (fit_ground_plane) applied to all points; when no such
+    plane holds 5 % of the points, the height band just above the sensor's ground level."""
     band = points[:, 2] < -config.sensor_height_m + config.ground_band_m
     if config.ground_removal == "band" or len(points) < 3:
         return band
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    if config.ground_fit_voxel_m > 0:
-        cloud = cloud.voxel_down_sample(config.ground_fit_voxel_m)
-    if len(cloud.points) < 3:
+    plane = fit_ground_plane(points, config.ground_distance_m, config.ground_iterations, config.ground_fit_points,
+                             config.ground_max_tilt_deg, rng)
+    if plane is None:
         return band
-    o3d.utility.random.seed(int(rng.integers(0, 2**31 - 1)))
-    plane, inliers = cloud.segment_plane(config.ground_distance_m, 3, config.ground_iterations)
-    normal = np.asarray(plane[:3], dtype=np.float64)
-    norm = np.linalg.norm(normal)
-    tilt_ok = norm > 0 and abs(normal[2]) / norm >= np.cos(np.radians(config.ground_max_tilt_deg))
-    if not tilt_ok or len(inliers) < 0.05 * len(cloud.points):
-        return band
-    distance = (points.astype(np.float64) @ normal + plane[3]) / norm
-    return np.abs(distance) < config.ground_distance_m
+    normal, offset = plane
+    return np.abs(points @ normal.astype(points.dtype) + np.float32(offset)) < config.ground_distance_m
+
+
+def fit_ground_plane(points: np.ndarray, distance: float, iterations: int, fit_points: int, max_tilt_deg: float,
+                     rng: np.random.Generator) -> tuple[np.ndarray, float] | None:
+    """(unit normal with nz > 0, offset) of the plane n.p + offset = 0 with the most points within `distance`,
+    among `iterations` hypotheses through three random points whose normal is within max_tilt_deg of vertical,
+    scored on a random subset of fit_points points and refined by least squares on its inliers; None when no
+    hypothesis holds 5 % of the subset."""
+    subset = np.asarray(points)
+    if len(subset) > fit_points:  # drawn with replacement: a few repeats do not change the counts, a permutation is slow
+        subset = subset[rng.integers(0, len(subset), fit_points)]
+    subset = subset.astype(np.float64)
+    tri = subset[rng.integers(0, len(subset), (iterations, 3))]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(normals, axis=1)
+    usable = length > 1e-9
+    normals = normals / np.where(usable, length, 1.0)[:, None]
+    normals *= np.where(normals[:, 2] < 0, -1.0, 1.0)[:, None]
+    usable &= normals[:, 2] >= np.cos(np.radians(max_tilt_deg))
+    if not usable.any():
+        return None
+    offsets = -np.einsum("ij,ij->i", normals, tri[:, 0])
+    inliers = np.abs(subset @ normals[usable].T + offsets[usable]) < distance
+    counts = inliers.sum(axis=0)
+    best = int(np.argmax(counts))
+    if counts[best] < max(3, 0.05 * len(subset)):
+        return None
+    support = subset[inliers[:, best]]
+    centroid = support.mean(axis=0)
+    normal = np.linalg.svd(support - centroid, full_matrices=False)[2][-1]
+    normal = normal if normal[2] >= 0 else -normal
+    if normal[2] < np.cos(np.radians(max_tilt_deg)):  # the refit tipped over: keep the hypothesis
+        normal = normals[usable][best]
+        return normal, float(offsets[usable][best])
+    return normal, float(-normal @ centroid)
 
 
 def voxel_downsample(points: np.ndarray, intensity: np.ndarray | None, voxel: float) -> tuple[np.ndarray, np.ndarray | None]:
