@@ -287,10 +287,8 @@ def _l1_energy(band: torch.Tensor) -> torch.Tensor:
 
 
 def _dct(n: int, like: torch.Tensor) -> torch.Tensor:
-    """The cached (n, n) DCT-II matrix; cloned when it was first made under inference mode but autograd runs now
-    (dct_matrix caches whatever tensor its first call made, and an inference tensor cannot be saved for backward)."""
-    matrix = dct_matrix(n, like.device, like.dtype)
-    return matrix.clone() if matrix.is_inference() and not torch.is_inference_mode_enabled() else matrix
+    """The cached (n, n) DCT-II matrix on the input's device and dtype."""
+    return dct_matrix(n, like.device, like.dtype)
 
 
 def _channel_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:

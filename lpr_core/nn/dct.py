@@ -20,6 +20,11 @@ def dct_matrix(n: int, device: torch.device | str | None = None, dtype: torch.dt
 
 @functools.lru_cache(maxsize=64)
 def _cached_dct_matrix(n: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    with torch.inference_mode(False):  # a matrix first made under inference mode must still serve autograd later
+        return _make_dct_matrix(n, device, dtype)
+
+
+def _make_dct_matrix(n: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
     k = torch.arange(n, dtype=torch.float64)[:, None]
     i = torch.arange(n, dtype=torch.float64)[None, :]
     basis = torch.cos(math.pi * k * (2 * i + 1) / (2 * n)) * math.sqrt(2.0 / n)
