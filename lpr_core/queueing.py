@@ -43,6 +43,32 @@ class LatestQueue(Generic[T]):
                 self._cond.wait(timeout)
             return self._items.popleft() if self._items else None
 
+    def resize(self, maxsize: int) -> None:
+        """Keep at most maxsize items from now on; the oldest beyond it are dropped (and counted) at once."""
+        if maxsize < 1:
+            raise ValueError(f"queue size must be >= 1, got {maxsize}")
+        with self._cond:
+            self._maxsize = maxsize
+            while len(self._items) > maxsize:
+                self._items.popleft()
+                self.dropped += 1
+
+    @property
+    def maxsize(self) -> int:
+        return self._maxsize
+
+    def wake(self) -> None:
+        """Make a waiting get() return now (with None when the queue is empty): the worker has other work."""
+        with self._cond:
+            self._cond.notify_all()
+
+    def clear(self) -> int:
+        """Drop every retained item (not counted as dropped); returns how many there were."""
+        with self._cond:
+            n = len(self._items)
+            self._items.clear()
+            return n
+
     def close(self) -> None:
         with self._cond:
             self._closed = True

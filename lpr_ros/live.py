@@ -1,5 +1,9 @@
-"""Driving the live node from Python: loop_closure_node in a subprocess, and an rclpy client that publishes scans
-(or plays a bag) and collects what the node publishes, over real DDS. Used by `make demo` and the tests."""
+"""Driving the live node from Python: loop_closure_node (or loop_closure_lifecycle_node) in a subprocess, and an
+rclpy client that publishes scans (or plays a bag), collects what the node publishes and calls its services,
+parameters and lifecycle transitions, over real DDS. Used by `make demo`, the tests and the benchmarks.
+
+Both sides load config/fastdds_large_data.xml (FASTRTPS_DEFAULT_PROFILES_FILE) unless the environment names
+another profile, so large clouds arrive whole (see that file)."""
 
 from __future__ import annotations
 
@@ -13,21 +17,51 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"  # what Fast DDS 2.14 (ROS 2 Jazzy) reads
+EXECUTABLES = {"loop_closure_node": "lpr_ros.node", "loop_closure_lifecycle_node": "lpr_ros.lifecycle_node"}
 
-def node_command() -> list[str]:
+
+def large_data_profile() -> Path:
+    """config/fastdds_large_data.xml of this checkout or install."""
+    from lpr_core.resources import config_dir
+
+    return config_dir() / "fastdds_large_data.xml"
+
+
+def transport_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    """env (default os.environ) with the large-data Fast DDS profile unless it names a profile already
+    (LPR_DDS_PROFILE=default: none, Fast DDS's own transports)."""
+    env = dict(os.environ if env is None else env)
+    if env.get("LPR_DDS_PROFILE") == "default":
+        env.pop(PROFILE_ENV, None)
+    elif not env.get(PROFILE_ENV):
+        env[PROFILE_ENV] = str(large_data_profile())
+    return env
+
+
+def use_transport_profile() -> None:
+    """Load the large-data profile into this process's DDS participants (before its first rclpy.init)."""
+    wanted = transport_env()
+    if PROFILE_ENV in wanted:
+        os.environ[PROFILE_ENV] = wanted[PROFILE_ENV]
+    else:
+        os.environ.pop(PROFILE_ENV, None)
+
+
+def node_command(executable: str = "loop_closure_node") -> list[str]:
     """The installed console script, as users run it (`make` installs it into .venv/bin)."""
-    script = Path(sys.executable).parent / "loop_closure_node"
-    return [str(script)] if script.is_file() else [sys.executable, "-m", "lpr_ros.node"]
+    script = Path(sys.executable).parent / executable
+    return [str(script)] if script.is_file() else [sys.executable, "-m", EXECUTABLES[executable]]
 
 
 class NodeProcess:
     """`loop_closure_node --ros-args ...` as a user runs it; output captured to a log file."""
 
-    def __init__(self, ros_args: list[str], log_path: Path) -> None:
+    def __init__(self, ros_args: list[str], log_path: Path, executable: str = "loop_closure_node") -> None:
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
-        command = [*node_command(), "--ros-args", *ros_args]
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "RCUTILS_COLORIZED_OUTPUT": "0"}
+        command = [*node_command(executable), "--ros-args", *ros_args]
+        env = {**transport_env(), "PYTHONUNBUFFERED": "1", "RCUTILS_COLORIZED_OUTPUT": "0"}
         self.proc = subprocess.Popen(command, env=env, stdout=self._log, stderr=subprocess.STDOUT)
 
     def output(self) -> str:
@@ -63,10 +97,11 @@ class NodeProcess:
         return float("nan")
 
 
-def run_node_to_exit(ros_args: list[str], timeout: float = 60.0) -> subprocess.CompletedProcess:
+def run_node_to_exit(ros_args: list[str], timeout: float = 60.0,
+                     executable: str = "loop_closure_node") -> subprocess.CompletedProcess:
     """Run the node until it exits by itself (e.g. on bad parameters), capturing its output."""
-    command = [*node_command(), "--ros-args", *ros_args]
-    return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+    command = [*node_command(executable), "--ros-args", *ros_args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=transport_env())
 
 
 class RosClient:
@@ -83,6 +118,7 @@ class RosClient:
         from sensor_msgs.msg import CameraInfo, Image, PointCloud2
         from std_msgs.msg import Float64MultiArray
 
+        use_transport_profile()
         self.context = Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node(node_name, context=self.context)
@@ -118,22 +154,87 @@ class RosClient:
             time.sleep(0.05)
         return False
 
-    def latest_diagnostics(self) -> dict[str, str]:
+    def latest_diagnostics(self, status_name: str = "loop closure detector") -> dict[str, str]:
+        """The newest /diagnostics status whose name ends with status_name, as its values plus `message`, `level`
+        (an int as text) and `hardware_id`; {} before one arrived."""
         with self._lock:
-            if not self.diagnostics:
-                return {}
-            status = self.diagnostics[-1].status[0]
-            level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
-            return {kv.key: kv.value for kv in status.values} | {"message": status.message, "level": str(level)}
+            for array in reversed(self.diagnostics):
+                for status in array.status:
+                    if status.name.endswith(status_name):
+                        level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
+                        return {kv.key: kv.value for kv in status.values} | {
+                            "message": status.message, "level": str(level), "hardware_id": status.hardware_id}
+        return {}
 
-    def wait_until(self, predicate: Callable[[dict[str, str]], bool], timeout: float = 60.0) -> dict[str, str]:
+    def wait_until(self, predicate: Callable[[dict[str, str]], bool], timeout: float = 60.0,
+                   status_name: str = "loop closure detector") -> dict[str, str]:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            diag = self.latest_diagnostics()
+            diag = self.latest_diagnostics(status_name)
             if diag and predicate(diag):
                 return diag
             time.sleep(0.1)
-        return self.latest_diagnostics()
+        return self.latest_diagnostics(status_name)
+
+    def call(self, service_type: type, name: str, request: Any | None = None, timeout: float = 30.0) -> Any:
+        """Call a service (e.g. std_srvs/Trigger on /loop_closure_node/save_database) and return its response;
+        TimeoutError when it is not offered or does not answer within timeout."""
+        client = self.node.create_client(service_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f"service {name} is not offered")
+            future = client.call_async(request if request is not None else service_type.Request())
+            deadline = time.monotonic() + timeout
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if not future.done():
+                raise TimeoutError(f"service {name} did not answer within {timeout} s")
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameters(self, node_name: str, values: dict[str, Any], timeout: float = 30.0) -> list[Any]:
+        """`ros2 param set` for each value (one request, applied one by one): the SetParametersResult of each."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+        return list(self.call(SetParameters, f"{node_name}/set_parameters", request, timeout).results)
+
+    def get_parameters(self, node_name: str, names: list[str], timeout: float = 30.0) -> dict[str, Any]:
+        """`ros2 param get`: name -> value (Python)."""
+        from rcl_interfaces.msg import Parameter as ParameterMsg
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import Parameter
+
+        response = self.call(GetParameters, f"{node_name}/get_parameters", GetParameters.Request(names=names), timeout)
+        values = zip(names, response.values, strict=True)
+        return {n: Parameter.from_parameter_msg(ParameterMsg(name=n, value=v)).value for n, v in values}
+
+    def describe_parameters(self, node_name: str, names: list[str], timeout: float = 30.0) -> dict[str, Any]:
+        """`ros2 param describe`: name -> rcl_interfaces/ParameterDescriptor."""
+        from rcl_interfaces.srv import DescribeParameters
+
+        response = self.call(DescribeParameters, f"{node_name}/describe_parameters", DescribeParameters.Request(names=names),
+                             timeout)
+        return dict(zip(names, response.descriptors, strict=True))
+
+    def lifecycle(self, node_name: str, transition: str, timeout: float = 120.0) -> bool:
+        """`ros2 lifecycle set NODE configure|activate|deactivate|cleanup|shutdown`: whether the transition succeeded."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        ids = {"configure": Transition.TRANSITION_CONFIGURE, "activate": Transition.TRANSITION_ACTIVATE,
+               "deactivate": Transition.TRANSITION_DEACTIVATE, "cleanup": Transition.TRANSITION_CLEANUP,
+               "shutdown": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN}
+        request = ChangeState.Request(transition=Transition(id=ids[transition]))
+        return bool(self.call(ChangeState, f"{node_name}/change_state", request, timeout).success)
+
+    def lifecycle_state(self, node_name: str, timeout: float = 30.0) -> str:
+        """`ros2 lifecycle get NODE`: the state's label (unconfigured, inactive, active, finalized)."""
+        from lifecycle_msgs.srv import GetState
+
+        return str(self.call(GetState, f"{node_name}/get_state", GetState.Request(), timeout).current_state.label)
 
     def loop_rows(self) -> list[tuple[float, ...]]:
         """The `loop_closures` messages' values (LIO-SAM's two)."""
