@@ -13,7 +13,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.rviz")),
         (f"share/{PACKAGE}/config/train", glob("config/train/*.yaml")),
         (f"share/{PACKAGE}/checkpoints", glob("checkpoints/*")),
         (f"share/{PACKAGE}/launch", glob("launch/*.py")),
@@ -28,6 +28,7 @@ setup(
     entry_points={
         "console_scripts": [
             "loop_closure_node = lpr_ros.node:main",
+            "loop_closure_lifecycle_node = lpr_ros.lifecycle_node:main",
             "lpr = lpr_ros.cli:main",
         ],
     },
