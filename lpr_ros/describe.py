@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from lpr_core.errors import FileFormatError
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.io.readers import read_scan_file
 from lpr_core.models import load_model
-from lpr_core.scan import Scan
+from lpr_core.scan import CameraFrame, Scan
 
 SCAN_SUFFIXES = (".bin", ".pcd")
 
@@ -39,24 +40,39 @@ def _is_bag(path: Path) -> bool:
     return (path.is_dir() and (path / "metadata.yaml").is_file()) or path.suffix in (".db3", ".mcap")
 
 
-def iter_scans(paths: list[Path], topic: str | None = None) -> Iterator[tuple[str, Scan]]:
-    """(row name, Scan) for every scan file, and every PointCloud2 message of any bag, in order."""
+def iter_scans(paths: list[Path], config: DetectorConfig, needs_camera: bool, topic: str | None = None
+               ) -> Iterator[tuple[str, Scan]]:
+    """(row name, Scan) for every scan file, and every PointCloud2 message of any bag, in order. For camera models,
+    a bag's scans carry the image paired as the node pairs it, and a KITTI .bin file the image and calibration of
+    the KITTI object layout beside it (../image_2/<name>.png, ../calib/<name>.txt)."""
     for path in paths:
         if _is_bag(path):
-            yield from _bag_scans(path, topic)
+            from lpr_ros.replay import ReplaySummary, paired_scans
+
+            summary = ReplaySummary(str(path), "")
+            for scan, _ in paired_scans(path, config, needs_camera, topic, summary):
+                yield f"{path}:{summary.topic}@{scan.stamp_ns}", scan
         else:
-            yield str(path), read_scan_file(path)
+            scan = read_scan_file(path)
+            if needs_camera:
+                scan.camera = kitti_object_camera(path)
+            yield str(path), scan
 
 
-def _bag_scans(path: Path, topic: str | None) -> Iterator[tuple[str, Scan]]:
-    from lpr_ros.replay import POINTCLOUD2, open_bag, points_connection
-    from msg_adapters.pointcloud2 import pointcloud2_to_scan
+def kitti_object_camera(path: Path) -> CameraFrame | None:
+    """The camera frame of a KITTI object-benchmark scan (velodyne/X.bin with image_2/X.png and calib/X.txt)."""
+    root = path.parent.parent
+    image_path, calib_path = root / "image_2" / f"{path.stem}.png", root / "calib" / f"{path.stem}.txt"
+    if not (image_path.is_file() and calib_path.is_file()):
+        return None
+    import matplotlib.image
 
-    with open_bag(path) as reader:
-        connection = points_connection(reader.connections, topic, path)
-        for _, _, raw in reader.messages(connections=[connection]):
-            scan = pointcloud2_to_scan(reader.deserialize(raw, POINTCLOUD2))
-            yield f"{path}:{connection.topic}@{scan.stamp_ns}", scan
+    from lpr_core.io.readers import kitti_camera, read_kitti_calib
+
+    image = matplotlib.image.imread(image_path)
+    image = (image[..., :3] * 255).round().astype(np.uint8) if image.dtype != np.uint8 else image[..., :3]
+    K, T_cam_lidar = kitti_camera(read_kitti_calib(calib_path))
+    return CameraFrame(np.ascontiguousarray(image), K, np.zeros(5), T_cam_lidar)
 
 
 def describe_inputs(inputs: list[str], config: DetectorConfig, topic: str | None = None, batch: int = 16
@@ -66,7 +82,11 @@ def describe_inputs(inputs: list[str], config: DetectorConfig, topic: str | None
     names: list[str] = []
     rows: list[np.ndarray] = []
     pending = []
-    for name, scan in iter_scans(expand_inputs(inputs), topic):
+    skipped = 0
+    for name, scan in iter_scans(expand_inputs(inputs), config, model.needs_camera, topic):
+        if model.needs_camera and scan.camera is None:
+            skipped += 1
+            continue
         names.append(name)
         pending.append(model.prepare(scan))
         if len(pending) >= batch:
@@ -74,8 +94,11 @@ def describe_inputs(inputs: list[str], config: DetectorConfig, topic: str | None
             pending = []
     if pending:
         rows.append(model.describe(pending).reshape(len(pending), -1))
+    if skipped:
+        print(f"warning: skipped {skipped} scan(s) without a camera image (model {model.name} needs one: a bag with "
+              "image and camera_info topics, or KITTI object files with image_2/ and calib/)", file=sys.stderr)
     if not rows:
-        raise FileFormatError("no scans found in the inputs")
+        raise FileFormatError("no scans found in the inputs" + (" with a camera image" if skipped else ""))
     return np.concatenate(rows).astype(np.float32), names
 
 

@@ -94,34 +94,49 @@ def replay_bag(bag: str | Path, config: DetectorConfig, topic: str | None = None
         detector, note = LoopClosureDetector.open(config)
         if note:
             print(f"warning: {note}", file=sys.stderr)
+    summary = ReplaySummary(str(bag), "")
+    t0 = time.perf_counter()
+    for scan, inputs in paired_scans(bag, config, detector.model.needs_camera, topic, summary, progress):
+        if inputs.camera is not None and scan.camera is None:
+            summary.rejected["no camera image within camera_slop_s"] += 1
+            continue
+        result = detector.process(scan, inputs.odometry_for(scan.frame_id))
+        if result.new_session:
+            print(f"warning: {result.new_session}", file=sys.stderr)
+        if result.rejected:
+            summary.rejected[result.rejected.split(" (")[0]] += 1
+        elif result.keyframe_id is not None:
+            summary.keyframes += 1
+            summary.keyframe_stamps_ns.append(scan.stamp_ns)
+            summary.keyframe_ids.append(result.keyframe_id)
+            summary.keyframe_poses.append(result.pose)
+        summary.candidates.extend(result.candidates)
+    summary.wall_s = time.perf_counter() - t0
+    if config.database_path:
+        detector.save()
+        summary.database_path = config.database_path
+    return summary
+
+
+def paired_scans(bag: str | Path, config: DetectorConfig, needs_camera: bool, topic: str | None = None,
+                 summary: ReplaySummary | None = None, progress: bool = False) -> Iterator[tuple[Scan, SensorInputs]]:
+    """Every decodable scan of the bag's PointCloud2 topic in order, once the node's rule says its odometry (and
+    image) have arrived (or sync_wait_s of message time passed), with its paired camera frame attached (None when
+    there is none) and the sensor inputs holding the odometry. Malformed messages are counted in `summary`."""
+    summary = summary if summary is not None else ReplaySummary(str(bag), "")
     with open_bag(bag) as reader:
         points = points_connection(reader.connections, topic, Path(bag))
-        inputs = SensorInputs(config, detector.model.needs_camera)
+        summary.topic = points.topic
+        inputs = SensorInputs(config, needs_camera)
         others = [c for c in reader.connections if c.msgtype in (ODOMETRY,) or
                   (inputs.camera is not None and c.msgtype in (IMAGE, CAMERA_INFO))]
-        summary = ReplaySummary(str(bag), points.topic)
         bar = _progress(points.msgcount, progress)
         wait_ns = round(float(NODE_PARAMS["sync_wait_s"]) * 1e9)
         pending: deque[Scan] = deque()
-        t0 = time.perf_counter()
 
-        def run(scan: Scan) -> None:
-            camera, why = inputs.camera_frame(scan.stamp_ns)
-            if inputs.camera is not None and camera is None:
-                summary.rejected[f"no camera image: {why.split(' (')[0]}"] += 1
-                return
-            scan.camera = camera
-            result = detector.process(scan, inputs.odometry_for(scan.frame_id))
-            if result.new_session:
-                print(f"warning: {result.new_session}", file=sys.stderr)
-            if result.rejected:
-                summary.rejected[result.rejected.split(" (")[0]] += 1
-            elif result.keyframe_id is not None:
-                summary.keyframes += 1
-                summary.keyframe_stamps_ns.append(scan.stamp_ns)
-                summary.keyframe_ids.append(result.keyframe_id)
-                summary.keyframe_poses.append(result.pose)
-            summary.candidates.extend(result.candidates)
+        def paired(scan: Scan) -> tuple[Scan, SensorInputs]:
+            scan.camera = inputs.camera_frame(scan.stamp_ns)[0]
+            return scan, inputs
 
         for connection, _, raw in reader.messages(connections=[points, *others]):
             if connection.msgtype != POINTCLOUD2:
@@ -137,15 +152,10 @@ def replay_bag(bag: str | Path, config: DetectorConfig, topic: str | None = None
                     summary.malformed[f"undecodable CDR ({type(exc).__name__}: {exc})"] += 1
             newest = pending[-1].stamp_ns if pending else 0
             while pending and (inputs.ready(pending[0]) or newest - pending[0].stamp_ns > wait_ns):
-                run(pending.popleft())
+                yield paired(pending.popleft())
         while pending:
-            run(pending.popleft())
-        summary.wall_s = time.perf_counter() - t0
+            yield paired(pending.popleft())
         bar.close()
-    if config.database_path:
-        detector.save()
-        summary.database_path = config.database_path
-    return summary
 
 
 def _feed(inputs: SensorInputs, reader: AnyReader, connection: Connection, raw: bytes) -> None:

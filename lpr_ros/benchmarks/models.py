@@ -17,8 +17,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-
 from lpr_core.timing import Timing
 from lpr_ros.benchmarks import BenchOptions, BenchRow, real_data_dir
 
@@ -28,16 +26,12 @@ THREADS = 2
 def _scan(needs_camera: bool):  # -> (Scan, str)
     data = real_data_dir()
     if needs_camera and data is not None:
-        from lpr_core.io.readers import kitti_camera, read_kitti_bin, read_kitti_calib
-        from lpr_core.scan import CameraFrame
+        from lpr_core.io.readers import read_kitti_bin
+        from lpr_ros.describe import kitti_object_camera
 
-        root = data / "kitti_object"
-        scan = read_kitti_bin(root / "velodyne" / "000000.bin")
-        import matplotlib.image
-
-        image = (matplotlib.image.imread(root / "image_2" / "000000.png")[..., :3] * 255).astype(np.uint8)
-        K, T = kitti_camera(read_kitti_calib(root / "calib" / "000000.txt"))
-        scan.camera = CameraFrame(image, K, np.zeros(5), T)
+        path = data / "kitti_object" / "velodyne" / "000000.bin"
+        scan = read_kitti_bin(path)
+        scan.camera = kitti_object_camera(path)
         return scan, "KITTI object 000000 + image"
     if data is not None and not needs_camera:
         from lpr_core.io.readers import read_kitti_bin
