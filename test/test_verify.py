@@ -105,7 +105,7 @@ def assert_close_to(result: Verification, truth: np.ndarray) -> None:
     assert result.accepted, result.reason
     assert result.reason == "ok"
     dt, da = pose_error(result.T_match_query, truth)
-    assert dt < 0.2 and da < 2.0, f"off by {dt:.3f} m, {da:.2f} deg (from {result.seed})"
+    assert dt < 0.2 and da < 2.0, f"off by {dt:.3f} m, {da:.2f} deg (from {result.initial_guess})"
 
 
 def scan_context_yaw(query: np.ndarray, match: np.ndarray) -> float:
@@ -189,7 +189,7 @@ def test_verification_is_deterministic_without_a_hint(sim: SimPlaces) -> None:
     first = verify_candidate(sim.cloud(query), sim.cloud(match), CONFIG)
     again = verify_candidate(sim.cloud(query), sim.cloud(match), CONFIG)
     np.testing.assert_allclose(first.T_match_query, again.T_match_query, atol=1e-9)
-    assert first.seed == again.seed
+    assert first.initial_guess == again.initial_guess
 
 
 def test_clouds_that_are_not_n_by_3_finite_points_are_refused() -> None:

@@ -36,7 +36,14 @@ class VerificationError(LprError):
 
 @dataclass(frozen=True)
 class VerificationConfig:
-    """Parameters `verification.*`: downsampling, ICP, global registration, acceptance and covariance."""
+    """Parameters `verification.*`: downsampling, ICP, global registration, acceptance and covariance.
+
+    Defaults measured on 121 right and 83 wrong pairs (KITTI 00-08, HKU Livox, MulRan Riverside, simulated VLP-16 and
+    HDL-64 loops): right pairs aligned within 0.2 m had fitness >= 0.53, point-to-plane RMSE <= 0.23 m and structure
+    fitness >= 0.33 (>= 0.40 but one); wrong pairs had structure fitness <= 0.30 (KITTI <= 0.12) and none passed all
+    three. A 0.75 m voxel (7.7k points for a KITTI scan instead of 12.9k) cost 30 % less CPU but put 4 right pairs
+    outside 0.2 m or below threshold.
+    """
 
     voxel_size_m: float = 0.5  # stored keyframe clouds and queries: one point (the centroid) per voxel
     normal_radius_m: float = 1.5  # normals from neighbours within this radius ...
@@ -109,7 +116,7 @@ class Verification:
     seconds: float = 0.0  # wall time of the verification
     plane_rmse: float = float("nan")  # RMS point-to-plane residual (m) of the pairs: what max_rmse_m bounds
     structure_fitness: float = 0.0  # share of the query's non-ground points within structure_distance_m of a match surface
-    seed: str = ""  # where the chosen alignment started: "hint", "ransac" or "yaw 45"
+    initial_guess: str = ""  # where the chosen alignment started: "hint", "ransac" or "yaw 45"
 
 
 def downsample_cloud(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
@@ -180,7 +187,7 @@ class _Pair:
         final = _icp(self.source, self.target, np.array(coarse.transformation), (c.max_correspondence_m,), c, c.icp_iterations)
         return self.judge(np.array(final.transformation), final, best)
 
-    def judge(self, T: np.ndarray, final: reg.RegistrationResult, seed: str) -> Verification:
+    def judge(self, T: np.ndarray, final: reg.RegistrationResult, initial_guess: str) -> Verification:
         """The acceptance measures, verdict and covariance of the final alignment T."""
         c = self.config
         pairs = np.asarray(final.correspondence_set, dtype=np.int64).reshape(-1, 2)
@@ -200,7 +207,8 @@ class _Pair:
         else:
             reason = "ok"
         covariance = point_to_plane_covariance(information, residuals, c.covariance_scale, c.min_variance, c.max_variance)
-        return Verification(reason == "ok", reason, fitness, rmse, T, covariance, 0.0, plane_rmse, structure_fitness, seed)
+        return Verification(reason == "ok", reason, fitness, rmse, T, covariance, 0.0, plane_rmse, structure_fitness,
+                            initial_guess)
 
 
 def _rank(v: Verification) -> tuple[bool, float, float]:
