@@ -56,6 +56,22 @@ NODE_DESCRIPTIONS = {
     "diagnostics.rate_tolerance": "points frequency check: the bounds are widened by this fraction",
 }
 
+# Descriptions where the comment beside a dataclass field is missing or says too little.
+DESCRIPTIONS = {
+    "distance_threshold": "a candidate is a loop when its descriptor distance is under this (learned models: 0 = the "
+                          "threshold calibrated into the checkpoint)",
+    "model": "descriptor model (lpr models lists them); its defaults come from config/<model>.yaml",
+    "device": "torch device of a learned model: cpu, cuda, cuda:0, ...",
+    "preprocessing.min_range_m": "drop points closer than this to the sensor",
+    "preprocessing.max_range_m": "drop points farther than this (Scan Context: also its radius)",
+    "preprocessing.ground_removal": "none, ransac (fit a plane) or band (drop points near the sensor's ground height)",
+    "preprocessing.voxel_size_m": "voxel downsampling before the model (0: off)",
+    "preprocessing.sampling": "none, random or fps: how num_points points are picked",
+    "preprocessing.seed": "random seed of sampling and RANSAC (the same scan gives the same descriptor)",
+    "scan_context.num_rings": "radial bins of the Scan Context image (the ring key's length)",
+    "scan_context.num_sectors": "angular bins of the Scan Context image (yaw resolution 360 / num_sectors deg)",
+}
+
 # What fixes the keyframe database (or the node's wiring): declared read_only, set at start only.
 FIXES_DATABASE = ("model", "checkpoint", "device", "database_path", "database_index", "verification", "icp.voxel_size_m")
 RESTART_ONLY = ("num_threads", "camera_slop_s", "camera_extrinsic", "lidar_extrinsic")
@@ -195,7 +211,8 @@ def _family(cls: type, prefix: str, defaults: dict[str, Any], read_only: bool | 
         default = defaults.get(name, _field_default(f))
         if isinstance(default, tuple):
             default = list(default)
-        specs[name] = ParamSpec(name, default, types[f.name], comments.get(f.name, ""), fixed, RANGES.get(name))
+        text = DESCRIPTIONS.get(name) or comments.get(f.name, "")
+        specs[name] = ParamSpec(name, default, types[f.name], text, fixed, RANGES.get(name))
     return specs
 
 
@@ -215,8 +232,8 @@ def parameter_specs(model: str) -> dict[str, ParamSpec]:
         if f.name in top:
             default = defaults.get(f.name, _field_default(f))
             specs[f.name] = ParamSpec(f.name, list(default) if isinstance(default, tuple) else default, top[f.name],
-                                      comments.get(f.name, ""), f.name in FIXES_DATABASE or f.name in RESTART_ONLY,
-                                      RANGES.get(f.name))
+                                      DESCRIPTIONS.get(f.name) or comments.get(f.name, ""),
+                                      f.name in FIXES_DATABASE or f.name in RESTART_ONLY, RANGES.get(f.name))
     specs["model"] = dataclasses.replace(specs["model"], default=model)
     specs.update(_family(PreprocessConfig, "preprocessing.", defaults, read_only=True))
     specs.update(_family(VerificationConfig, "icp.", defaults, read_only=None))
