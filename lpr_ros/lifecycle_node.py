@@ -18,15 +18,12 @@ unconfigured. Ctrl-C or SIGTERM saves as shutdown does.
 from __future__ import annotations
 
 import sys
-import time
 from typing import Any
 
-import rclpy
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from lpr_core.errors import LprError
-from lpr_ros.node_core import LoopClosureCore, run_until_shutdown
+from lpr_ros.node_core import LoopClosureCore, run_node
 
 NODE_NAME = "loop_closure_lifecycle_node"
 
@@ -39,6 +36,7 @@ class LoopClosureLifecycleNode(LifecycleNode):
         self.core = LoopClosureCore(self)
         self.configured = self.active = self.finalized = False
         self.save_failed = False
+        self.get_logger().info("unconfigured: waiting for the configure transition")
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
@@ -92,29 +90,7 @@ class LoopClosureLifecycleNode(LifecycleNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv if argv is not None else sys.argv)
-    try:
-        node = LoopClosureLifecycleNode()
-    except LprError as exc:
-        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    node.get_logger().info("unconfigured: waiting for the configure transition")
-
-    def spin() -> None:
-        while rclpy.ok() and not node.finalized:
-            executor.spin_once(timeout_sec=0.2)
-        time.sleep(0.2)  # let the shutdown transition's response go out
-
-    try:
-        saved = run_until_shutdown(spin, node.finish, node.get_logger().warning)
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0 if saved else 1
+    return run_node(LoopClosureLifecycleNode, NODE_NAME, argv)
 
 
 if __name__ == "__main__":

@@ -18,12 +18,9 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-import rclpy
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 
-from lpr_core.errors import LprError
-from lpr_ros.node_core import LoopClosureCore, run_until_shutdown
+from lpr_ros.node_core import LoopClosureCore, run_node
 
 
 class LoopClosureNode(Node):
@@ -36,7 +33,7 @@ class LoopClosureNode(Node):
         self.core.activate()
         self.get_logger().info(self.core.describe())
 
-    def shutdown(self) -> bool:
+    def finish(self) -> bool:
         """Stop the worker after the scan in hand, let a running autosave finish, then save the database; False when
         the save failed."""
         self.core.stop_worker()
@@ -44,22 +41,7 @@ class LoopClosureNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv if argv is not None else sys.argv)
-    try:
-        node = LoopClosureNode()
-    except LprError as exc:
-        print(f"loop_closure_node: error: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    executor = MultiThreadedExecutor(num_threads=2)  # services in their own callback group beside the subscriptions
-    executor.add_node(node)
-    try:
-        saved = run_until_shutdown(executor.spin, node.shutdown, node.get_logger().warning)
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0 if saved else 1
+    return run_node(LoopClosureNode, "loop_closure_node", argv)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
@@ -640,20 +641,50 @@ def _status(level: bytes, name: str, message: str, hardware_id: str, values: dic
     return status
 
 
-def run_until_shutdown(spin: Callable[[], None], finish: Callable[[], bool], log: Callable[[str], None]) -> bool:
-    """spin() until Ctrl-C / SIGTERM / shutdown, then finish() (stop and save) with further SIGINT and SIGTERM
-    held off, so a second Ctrl-C during the save lets it finish instead of leaving it half done. Returns finish()'s."""
-    from rclpy.executors import ExternalShutdownException
+def run_node(make_node: Callable[[], Node], executable: str, argv: list[str] | None = None) -> int:
+    """A node's main: rclpy.init, make_node(), spin on a multi-threaded executor (the services' callback group
+    beside the subscriptions) until SIGINT or SIGTERM (or the node's `finalized`), then node.finish() (stop, save)
+    and tear down. The signals are the node's own (rclpy's handlers are off), so the context stays valid while it
+    saves and a second Ctrl-C during the save is only logged. Exit code 0, 1 when the save failed, 2 on bad
+    parameters or an unusable database."""
+    import sys
 
-    with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):
-        spin()
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    def hold(signum: int, frame: object) -> None:
-        log(f"{signal.Signals(signum).name} during the final save: finishing the save first")
+    rclpy.init(args=argv if argv is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    node: Node | None = None
 
-    previous = {sig: signal.signal(sig, hold) for sig in (signal.SIGINT, signal.SIGTERM)}
+    def on_signal(signum: int, frame: object) -> None:
+        name = signal.Signals(signum).name
+        if stop.is_set():
+            message = f"{name} while stopping: finishing the save first"
+            if node is not None:
+                node.get_logger().warning(message)
+            else:
+                print(message, file=sys.stderr)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)  # kept to the end: a late Ctrl-C is only logged, never a traceback
     try:
-        return finish()
+        try:
+            node = make_node()
+        except LprError as exc:
+            print(f"{executable}: error: {exc}", file=sys.stderr)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        try:
+            with contextlib.suppress(ExternalShutdownException):
+                while not stop.is_set() and rclpy.ok() and not getattr(node, "finalized", False):
+                    executor.spin_once(timeout_sec=0.1)
+            saved = node.finish()
+        finally:
+            executor.shutdown()
+            destroyed, node = node, None
+            destroyed.destroy_node()
+        return 0 if saved else 1
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        rclpy.try_shutdown()

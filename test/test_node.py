@@ -355,3 +355,118 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
     assert edge.header.frame_id == "map"
     assert (edge.header.stamp.sec, edge.header.stamp.nanosec) == (200, 0)  # the query scan's stamp, not wall time
     assert [(p.x, p.y) for p in edge.points] == [(10.0, 5.0), (0.0, 5.0)]  # query then match
+
+
+def stored_stamps(database: Path) -> list[int]:
+    """The keyframe stamps (s) of the database on disk."""
+    from lpr_core.database import KeyframeDatabase
+
+    db = KeyframeDatabase.load(database)
+    return [round(db.keyframe(i).stamp_ns / SECOND) for i in range(len(db))]
+
+
+def test_services_save_clear_and_pause(node_factory, client, tmp_path):
+    from std_srvs.srv import SetBool, Trigger
+
+    database = tmp_path / "map.lprdb"
+    scans = sim_scans()[:3]
+    node = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", "-p", "autosave_period_s:=0.0",
+                        "-p", "novelty_threshold:=0.0")
+    assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
+    publish_laps(client, scans, laps=1, start_ns=0)
+    client.wait_until(lambda d: d["database_size"] == "3", timeout=60)
+    saved = client.call(Trigger, "/loop_closure_node/save_database")
+    assert saved.success and "saved 3 keyframes" in saved.message, saved.message
+    assert stored_stamps(database) == [0, 0, 0]
+
+    paused = client.call(SetBool, "/loop_closure_node/pause", SetBool.Request(data=True))
+    assert paused.success and "paused" in paused.message
+    publish_laps(client, scans[:2], laps=1, start_ns=40 * SECOND)
+    diag = client.wait_until(lambda d: d["scans_paused"] == "2", timeout=30)
+    assert diag["scans_paused"] == "2" and diag["database_size"] == "3" and diag["paused"] == "true"
+    assert not client.loop_rows()  # paused: no matching
+    assert client.call(SetBool, "/loop_closure_node/pause", SetBool.Request(data=False)).success
+
+    cleared = client.call(Trigger, "/loop_closure_node/clear_database")
+    assert cleared.success and "cleared 3 keyframes" in cleared.message and "kept" in cleared.message
+    publish_laps(client, scans, laps=1, start_ns=80 * SECOND)
+    diag = client.wait_until(lambda d: d["database_size"] == "3" and d["scans_processed"] == "6", timeout=60)
+    assert diag["autosave_suspended"] == "true" and not client.loop_rows()  # nothing left to match
+    assert stored_stamps(database) == [0, 0, 0]  # the file is kept
+    resumed = client.call(Trigger, "/loop_closure_node/save_database")
+    assert resumed.success and "autosave resumed" in resumed.message
+    assert stored_stamps(database) == [80, 80, 80]
+
+    assert client.call(Trigger, "/loop_closure_node/clear_database").success
+    assert node.stop() == 0
+    assert stored_stamps(database) == [80, 80, 80]  # cleared and not saved since: kept on shutdown too
+    assert "was cleared and not saved since" in node.output()
+
+
+def test_diagnostics_count_over_a_window_check_the_rate_and_go_stale(node_factory, client):
+    scan = sim_scans()[0]
+    node = node_factory("-p", RELIABLE, "-p", "diagnostics.window_s:=2.0", "-p", "diagnostics.stale_timeout_s:=1.5",
+                        "-p", "diagnostics.min_rate_hz:=2.0", "-p", "diagnostics.max_rate_hz:=100.0",
+                        "-p", "diagnostics_period_s:=0.25")
+    assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
+    stale = client.wait_until(lambda d: d["level"] == "3", timeout=30)
+    assert stale["level"] == "3" and "no scan received yet" in stale["message"]  # STALE before the first scan
+    rate = client.wait_until(lambda d: True, status_name="points topic status")
+    assert rate["level"] == "2" and rate["message"] == "No events recorded."
+
+    client.points_pub.publish(malformed_clouds(scan)["missing x/y/z"])
+    stamp = 0
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        client.points_pub.publish(cloud(scan, stamp))
+        stamp += SECOND // 10
+        time.sleep(0.1)
+    warn = client.wait_until(lambda d: d["level"] == "1", timeout=10)
+    assert warn["level"] == "1" and warn["malformed_in_window"] == "1" and "no x/y/z field" in warn["message"], warn
+    assert warn["hardware_id"] == "velodyne"  # the LiDAR frame
+    rate = client.wait_until(lambda d: d["level"] == "0", status_name="points topic status", timeout=10)
+    assert rate["message"] == "Desired frequency met" and 2.0 < float(rate["Actual frequency (Hz)"]) < 100.0, rate
+
+    deadline = time.monotonic() + 4.0  # good scans for longer than the window: the malformed one ages out
+    while time.monotonic() < deadline:
+        client.points_pub.publish(cloud(scan, stamp))
+        stamp += SECOND // 10
+        time.sleep(0.1)
+    ok = client.wait_until(lambda d: d["level"] == "0", timeout=10)
+    assert ok["level"] == "0" and ok["scans_malformed"] == "1" and ok["malformed_in_window"] == "0", ok
+    assert float(ok["latency_p50_ms"]) >= float(ok["processing_p50_ms"]) > 0
+    stale = client.wait_until(lambda d: d["level"] == "3", timeout=10)  # scans stop: STALE after the timeout
+    assert stale["level"] == "3" and "no scan received on /points" in stale["message"]
+
+
+def test_a_clock_jumping_back_starts_a_new_session_with_a_warning(node_factory, client):
+    scans = sim_scans()[:3]
+    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", "novelty_threshold:=0.0")
+    assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
+    publish_laps(client, scans, laps=1, start_ns=100 * SECOND)
+    publish_laps(client, scans, laps=1, start_ns=10 * SECOND)  # a bag looped: the stamps start over
+    diag = client.wait_until(lambda d: d["scans_processed"] == "6", timeout=60)
+    assert diag["new_sessions"] == "1" and diag["session"] == "1", diag
+    assert "the clock jumped back from 100.200 s to 10.000 s: starting session 1" in node.output()
+    # the future is not matched against the past inside one session; the earlier session's keyframes still match
+    edges = client.wait_for_loops(3, timeout=20)
+    assert [(e.query_session, e.match_session) for e in edges] == [(1, 0)] * 3
+    assert [(e.query_id, e.match_id) for e in edges] == [(3, 0), (4, 1), (5, 2)]
+
+
+def test_a_second_sigint_during_the_final_save_lets_it_finish(node_factory, client, tmp_path):
+    database = tmp_path / "map.lprdb"
+    node = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", "-p", "novelty_threshold:=0.0")
+    assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
+    sent = publish_laps(client, sim_scans(), laps=1, start_ns=0, period_s=0.05)
+    client.wait_until(lambda d: d["database_size"] == str(sent), timeout=60)
+    node.proc.send_signal(signal.SIGINT)
+    assert node.wait_for_output(f"saving {sent} keyframes", timeout=30), node.output()
+    again = node.proc.poll() is None
+    if again:
+        node.proc.send_signal(signal.SIGINT)  # impatient: Ctrl-C again while it saves
+    assert node.stop() == 0, node.output()
+    assert f"saved {sent} keyframes" in node.output()
+    assert not again or "SIGINT while stopping: finishing the save first" in node.output()
+    assert len(stored_stamps(database)) == sent
+    assert not [p.name for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]  # nothing half written left
