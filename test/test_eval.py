@@ -11,11 +11,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lpr_core.datasets.base import open_dataset
+from lpr_core.datasets.base import PlaceSequence, open_dataset
 from lpr_core.datasets.cache import PreparedCache
-from lpr_core.eval.baselines import map_closures_sequence
+from lpr_core.eval.baselines import NO_MATCH_DISTANCE, map_closures_sequence
 from lpr_core.eval.report import write_report
-from lpr_core.eval.runner import MAP_CLOSURES, REFERENCE, EvalConfig, build_methods, describe, distance_matrix, evaluate
+from lpr_core.eval.runner import (
+    MAP_CLOSURES,
+    REFERENCE,
+    EvalConfig,
+    Figures,
+    build_methods,
+    describe,
+    distance_matrix,
+    evaluate,
+    loop_closure,
+)
+from lpr_core.scan import Scan
 from lpr_ros.commands import eval as eval_command
 
 HISTOGRAM = f"histogram ({REFERENCE} input)"
@@ -86,6 +97,34 @@ def test_map_closures_builds_local_maps_and_gives_each_scan_one_candidate() -> N
     assert outcome.ms_per_scan > 0  # odometry + maps + matching
     older = (sequence.stamps_ns[None, :] < sequence.stamps_ns[:, None] - 1_000_000_000).any(axis=1)
     assert np.array_equal(np.isfinite(outcome.distance).sum(axis=1), older.astype(int))  # one candidate per scan
+
+
+class _Parked(PlaceSequence):
+    """A robot that stands still for a minute: every scan after the window revisits the first ones."""
+
+    name, group = "parked", "parked"
+
+    def __init__(self) -> None:
+        self.stamps_ns = np.arange(61, dtype=np.int64) * 1_000_000_000
+        self.poses = np.tile(np.eye(4), (61, 1, 1))
+
+    def scan(self, i: int) -> Scan:
+        raise NotImplementedError
+
+
+def test_map_closures_scans_without_a_closure_are_never_reported() -> None:
+    sequence = _Parked()
+    distance = np.full((61, 61), np.inf)
+    distance[30:, 0] = NO_MATCH_DISTANCE  # the placeholder sits on a true place here
+    distance[45, 3] = 1.0 / (1.0 + 20)  # one real closure
+    fig = Figures(MAP_CLOSURES, "parked")
+    config = EvalConfig(data=("x",), exclusion_window_s=29.5)
+    loop_closure(fig, [sequence], [distance], config, unreported=NO_MATCH_DISTANCE)
+    assert fig.per_sequence["parked"]["revisits"] == 31
+    assert fig.recall_at_1 == pytest.approx(1 / 31) and fig.f1_max == pytest.approx(2 / 32)  # P 1, R 1/31
+    plain = Figures(MAP_CLOSURES, "parked")
+    loop_closure(plain, [sequence], [distance], config)
+    assert plain.recall_at_1 == 1.0  # what the placeholder would claim without `unreported`
 
 
 def _pointnetvlad_fixture(root: Path) -> None:

@@ -24,7 +24,9 @@ from lpr_core.datasets.base import PlaceSequence
 from lpr_core.models.base import DescriptorModel, ModelParams, l2_distance
 from lpr_core.preprocess import PreparedScan
 
-NO_MATCH_DISTANCE = 2.0  # MapClosures' distances are 1 / (1 + inliers) <= 1/3; a scan without a closure gets this
+# MapClosures' distances are 1 / (1 + inliers) <= 1/3. A scan without a closure gets this at some older scan (the
+# metrics need one per scan); the runner drops PR points at this distance, so such scans count as never reported.
+NO_MATCH_DISTANCE = 2.0
 
 
 @dataclass(frozen=True)
@@ -142,8 +144,8 @@ def _scan_matches(sequence: PlaceSequence, odom: np.ndarray, spans: list[tuple[i
     """Each scan's match from its map's closures. A map closure aligns two local maps that overlap, which they do
     tens of metres apart; it names a revisit of a scan only where its alignment puts the scan within gate_m of a
     reference-map scan older than the window (MapClosures' own estimate, no ground truth). Of those, the closure
-    with the most inliers gives the match and its score. A scan without one is given the older scan farthest
-    away (by the sequence's poses) at NO_MATCH_DISTANCE, so that it never counts as a true match."""
+    with the most inliers gives the match and its score. A scan without one gets NO_MATCH_DISTANCE at the older
+    scan farthest away (by the sequence's poses): a placeholder that the runner's PR curve leaves out."""
     n = len(sequence)
     stamps_s = np.asarray(sequence.stamps_ns, np.float64) * 1e-9
     distance = np.full((n, n), np.inf)

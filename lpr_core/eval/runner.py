@@ -36,7 +36,7 @@ from tqdm import tqdm
 from lpr_core.datasets.base import PlaceSequence, open_dataset
 from lpr_core.datasets.cache import PreparedCache, default_cache_root
 from lpr_core.errors import ConfigError
-from lpr_core.eval.baselines import RangeHeightHistogram, map_closures_sequence
+from lpr_core.eval.baselines import NO_MATCH_DISTANCE, RangeHeightHistogram, map_closures_sequence
 from lpr_core.eval.metrics import loop_closure_pr, pairwise_distances, retrieval_recall
 from lpr_core.models.base import DescriptorModel
 
@@ -249,17 +249,30 @@ def _label(specs: list[str]) -> str:
     return names[0] if len(names) == 1 else f"{names[0]}+{len(names) - 1} more"
 
 
-def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: list[np.ndarray], config: EvalConfig) -> None:
-    """Fill the loop-closure figures: means over the sequences that have revisits."""
+def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: list[np.ndarray], config: EvalConfig,
+                 unreported: float | None = None) -> None:
+    """Fill the loop-closure figures: means over the sequences that have revisits. `unreported`: the distance that
+    marks a scan without a candidate (MapClosures); PR points at or beyond it are dropped, so such scans count as
+    never reported (R@1 = the recall of the last point left, as for descriptors at their largest threshold)."""
     scores = []
     for seq, d in zip(sequences, distances, strict=True):
         r = loop_closure_pr(np.zeros((len(seq), 1)), seq.positions, seq.stamps_ns, config.exclusion_window_s,
                             config.tp_m, config.fp_m, distance=d)
-        figures.per_sequence[seq.name] = {"revisits": r.revisits, "f1_max": r.f1_max, "recall_at_1": r.recall_at_1,
-                                          "threshold": r.threshold_at_f1_max}
+        precision, recall, thresholds = r.precision, r.recall, r.thresholds
+        f1_max, recall_at_1, threshold = r.f1_max, r.recall_at_1, r.threshold_at_f1_max
+        if unreported is not None:
+            keep = thresholds < unreported
+            precision, recall, thresholds = precision[keep], recall[keep], thresholds[keep]
+            f1 = np.where(precision + recall > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
+            best = int(np.argmax(f1)) if len(f1) else -1
+            f1_max = float(f1[best]) if best >= 0 else 0.0
+            threshold = float(thresholds[best]) if best >= 0 else float("nan")
+            recall_at_1 = float(recall[-1]) if len(recall) else 0.0
+        figures.per_sequence[seq.name] = {"revisits": r.revisits, "f1_max": f1_max, "recall_at_1": recall_at_1,
+                                          "threshold": threshold}
         if r.revisits:
-            scores.append((r.f1_max, r.recall_at_1, r.threshold_at_f1_max))
-            figures.pr_curves[seq.name] = {"precision": r.precision.tolist(), "recall": r.recall.tolist()}
+            scores.append((f1_max, recall_at_1, threshold))
+            figures.pr_curves[seq.name] = {"precision": precision.tolist(), "recall": recall.tolist()}
     if scores:
         figures.f1_max = float(np.mean([s[0] for s in scores]))
         figures.recall_at_1 = float(np.mean([s[1] for s in scores]))
@@ -402,7 +415,7 @@ def _run_map_closures(fig: Figures, dataset: Dataset, config: EvalConfig, progre
         outcomes.append(map_closures_sequence(seq, config.map_closures_map_m, config.exclusion_window_s, config.tp_m,
                                               progress))
     if runnable:
-        loop_closure(fig, runnable, [o.distance for o in outcomes], config)
+        loop_closure(fig, runnable, [o.distance for o in outcomes], config, unreported=NO_MATCH_DISTANCE)
         for seq, outcome in zip(runnable, outcomes, strict=True):
             fig.per_sequence[seq.name].update(maps=outcome.maps, closures=outcome.closures)
         fig.ms_per_scan = 1000.0 * sum(o.seconds for o in outcomes) / sum(len(s) for s in runnable)
