@@ -42,10 +42,7 @@ def loop_closure_message(candidate: LoopCandidate, kit: MessageKit) -> Any:
 def edge_values(candidate: LoopCandidate) -> list[float]:
     """The `loop_closure_edges` values in EDGE_LAYOUT order."""
     T = np.asarray(candidate.T_match_query, dtype=np.float64)
-    if np.isfinite(T).all():
-        pose = [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()]
-    else:
-        pose = [float("nan")] * 7
+    pose = [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()] if np.isfinite(T).all() else [float("nan")] * 7
     return [candidate.query_stamp, candidate.match_stamp, float(candidate.query_id), float(candidate.match_id),
             float(candidate.query_session), float(candidate.match_session), candidate.distance, candidate.fitness,
             candidate.inlier_rmse, *pose, *np.asarray(candidate.covariance, dtype=np.float64).reshape(36)]

@@ -110,7 +110,7 @@ def test_a_few_optimiser_steps_lower_a_triplet_loss(sim_scans):
         inputs = model.to_tensors(prepared)
         optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
 
-        def loss() -> torch.Tensor:
+        def loss(model: TorchDescriptorModel = model, inputs: dict = inputs) -> torch.Tensor:
             """A soft triplet loss: never exactly zero, so it can always be lowered."""
             d = model.embed(inputs)
             positive = (d[0] - d[1]).norm() + (d[2] - d[3]).norm()

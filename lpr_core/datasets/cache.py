@@ -71,5 +71,5 @@ def _load(path: Path) -> PreparedScan:
         camera = None
         if "image" in z:
             camera = CameraFrame(z["image"], z["K"], z["D"], z["T_cam_lidar"], int(z["camera_stamp_ns"]))
-        return PreparedScan(z["points"], z["intensity"] if "intensity" in z else None, int(z["stamp_ns"]), camera,
+        return PreparedScan(z["points"], z.get("intensity"), int(z["stamp_ns"]), camera,
                             float(z["scale"]), z["offset"])

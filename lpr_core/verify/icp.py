@@ -250,14 +250,21 @@ def _ransac(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, co
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=config.fpfh_radius_m, max_nn=config.fpfh_max_nn)
     source_features, target_features = (reg.compute_fpfh_feature(c, search) for c in (source, target))
     o3d.utility.random.seed(config.seed)
-    # quiet: open3d warns on stderr whenever the mutual filter leaves few pairs (usual for a wrong candidate)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        result = reg.registration_ransac_based_on_feature_matching(
-            source, target, source_features, target_features, True, config.ransac_distance_m,
-            reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(config.ransac_edge_ratio),
-             reg.CorrespondenceCheckerBasedOnDistance(config.ransac_distance_m)],
-            reg.RANSACConvergenceCriteria(config.ransac_iterations, config.ransac_confidence))
+    # one thread: open3d's parallel RANSAC keeps whichever thread's best hypothesis wins the race, so the same pair
+    # could give another answer on another run, and `lpr replay` would not equal the live node
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        # quiet: open3d warns on stderr whenever the mutual filter leaves few pairs (usual for a wrong candidate)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            result = reg.registration_ransac_based_on_feature_matching(
+                source, target, source_features, target_features, True, config.ransac_distance_m,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(config.ransac_edge_ratio),
+                 reg.CorrespondenceCheckerBasedOnDistance(config.ransac_distance_m)],
+                reg.RANSACConvergenceCriteria(config.ransac_iterations, config.ransac_confidence))
+    finally:
+        o3d.utility.set_max_threads(threads)
     return np.array(result.transformation)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from lpr_core.timing import Timing
 
-SUITES = ("conversion", "sim", "database", "pipeline", "nn_blocks", "models")
+SUITES = ("conversion", "sim", "database", "pipeline", "nn_blocks", "models", "verify")
 
 
 @dataclass(frozen=True)

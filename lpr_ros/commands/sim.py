@@ -138,7 +138,7 @@ def write_params(path: Path, drive: Drive, window_s: float | None) -> None:
              "/**:", "  ros__parameters:"]
     body = []
     if drive.camera is not None:
-        numbers = ", ".join(f"{v:.12g}" for v in drive.camera.extrinsic_xyzrpy())
+        numbers = ", ".join(repr(float(v)) for v in drive.camera.extrinsic_xyzrpy())  # all floats: rcl wants one type
         body.append("    # the camera's optical frame (z forward, x right, y down) in the LiDAR frame: x y z (m) roll pitch "
                     "yaw (rad), as static_transform_publisher --x --y --z --roll --pitch --yaw")
         body.append(f"    camera_extrinsic: [{numbers}]")
