@@ -46,7 +46,7 @@ class LoopClosureLifecycleNode(LifecycleNode):
             self.core.cleanup()
             return TransitionCallbackReturn.FAILURE
         self.configured = True
-        self.get_logger().info(f"configured: {self.core.describe()}")
+        self.get_logger().info(f"configured: {self.core.describe(listening=False)}")
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -225,8 +225,11 @@ class RosClient:
         from lifecycle_msgs.srv import ChangeState
 
         ids = {"configure": Transition.TRANSITION_CONFIGURE, "activate": Transition.TRANSITION_ACTIVATE,
-               "deactivate": Transition.TRANSITION_DEACTIVATE, "cleanup": Transition.TRANSITION_CLEANUP,
-               "shutdown": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN}
+               "deactivate": Transition.TRANSITION_DEACTIVATE, "cleanup": Transition.TRANSITION_CLEANUP}
+        if transition == "shutdown":  # one shutdown transition per primary state, as `ros2 lifecycle set` picks
+            shutdown = {"unconfigured": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN,
+                        "inactive": Transition.TRANSITION_INACTIVE_SHUTDOWN, "active": Transition.TRANSITION_ACTIVE_SHUTDOWN}
+            ids["shutdown"] = shutdown[self.lifecycle_state(node_name, timeout)]
         request = ChangeState.Request(transition=Transition(id=ids[transition]))
         return bool(self.call(ChangeState, f"{node_name}/change_state", request, timeout).success)
 

@@ -28,7 +28,6 @@ Diagnostics, after diagnostic_updater's conventions: one DiagnosticArray per per
 
 from __future__ import annotations
 
-import contextlib
 import re
 import signal
 import threading
@@ -193,13 +192,13 @@ class LoopClosureCore:
             self.node.create_service(SetBool, "~/pause", self._on_pause, callback_group=group),
         ]
 
-    def describe(self) -> str:
-        """The start-up line: what runs, with which database, listening where."""
+    def describe(self, listening: bool = True) -> str:
+        """The start-up line: what runs, with which database (and listening where)."""
         camera = f", camera on {self.node.resolve_topic_name('image')}" if self.inputs.camera is not None else ""
+        where = f"; listening on {self.node.resolve_topic_name('points')}{camera}" if listening else ""
         return (f"model {self.config.model}, threshold {self.detector.threshold:g}, exclusion window "
                 f"{self.config.exclusion_window_s} s, verification {self.config.verification}, database "
-                f"{self.database_path or '(in memory)'} with {len(self.detector.database)} keyframes; "
-                f"listening on {self.node.resolve_topic_name('points')}{camera}")
+                f"{self.database_path or '(in memory)'} with {len(self.detector.database)} keyframes{where}")
 
     def activate(self) -> None:
         """Subscribe, start the worker and the diagnostics."""
@@ -677,9 +676,13 @@ def run_node(make_node: Callable[[], Node], executable: str, argv: list[str] | N
         executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
         try:
-            with contextlib.suppress(ExternalShutdownException):
-                while not stop.is_set() and rclpy.ok() and not getattr(node, "finalized", False):
+            while not stop.is_set() and rclpy.ok() and not getattr(node, "finalized", False):
+                try:
                     executor.spin_once(timeout_sec=0.1)
+                except ExternalShutdownException:
+                    break
+                except Exception:  # a failing callback (or rclpy refusing a request) must not end loop detection
+                    node.get_logger().error(f"a callback failed:\n{traceback.format_exc()}")
             saved = node.finish()
         finally:
             executor.shutdown()

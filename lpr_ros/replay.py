@@ -25,6 +25,7 @@ from lpr_core.detector import LoopClosureDetector
 from lpr_core.errors import LprError, MessageFormatError
 from lpr_core.files import atomic_write
 from lpr_core.loops import LoopCandidate
+from lpr_core.io.bags import POINTCLOUD2, BagError, open_bag, points_connection  # noqa: F401 - BagError re-exported
 from lpr_core.scan import Scan, stamp_to_ns
 from lpr_core.sync import SensorInputs
 from msg_adapters.image import camera_info_to_intrinsics, image_to_rgb
@@ -32,7 +33,6 @@ from msg_adapters.loops import edge_values
 from msg_adapters.odometry import odometry_to_pose
 from msg_adapters.pointcloud2 import pointcloud2_to_scan
 
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -40,10 +40,6 @@ CSV_FIELDS = ("query_stamp", "match_stamp", "query_id", "match_id", "distance") 
 POSE_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
 CSV_HEADER = ",".join((*CSV_FIELDS, "query_session", "match_session", "yaw_rad", "fitness", "inlier_rmse", *POSE_FIELDS,
                        *(f"cov_{i}{j}" for i in range(6) for j in range(6)), "accepted", "reason"))
-
-
-class BagError(LprError):
-    """A bag that cannot be opened or has no usable PointCloud2 topic."""
 
 
 @dataclass
@@ -171,41 +167,6 @@ def _feed(inputs: SensorInputs, reader: AnyReader, connection: Connection, raw: 
         else:
             intrinsics = camera_info_to_intrinsics(msg)
             inputs.add_intrinsics(intrinsics.K, intrinsics.D)
-
-
-@contextmanager
-def open_bag(bag: str | Path) -> Iterator[AnyReader]:
-    """An open rosbags AnyReader (ROS 2 Jazzy types for bags without stored definitions); BagError if unreadable."""
-    bag = Path(bag)
-    if not bag.exists():
-        raise BagError(f"bag {bag} does not exist")
-    reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-    try:
-        reader.open()
-    except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
-        raise BagError(f"cannot open bag {bag}: {exc}") from exc
-    try:
-        yield reader
-    finally:
-        reader.close()
-
-
-def points_connection(connections: Iterable[Connection], topic: str | None, bag: Path) -> Connection:
-    """The PointCloud2 connection to read: `topic`, or the bag's only PointCloud2 topic; BagError otherwise."""
-    clouds = [c for c in connections if c.msgtype == POINTCLOUD2]
-    if topic is not None:
-        named = [c for c in connections if c.topic == topic]
-        if not named:
-            raise BagError(f"bag {bag} has no topic {topic}; PointCloud2 topics: {', '.join(c.topic for c in clouds) or 'none'}")
-        if named[0].msgtype != POINTCLOUD2:
-            raise BagError(f"topic {topic} in {bag} carries {named[0].msgtype}, not {POINTCLOUD2}")
-        return named[0]
-    if not clouds:
-        raise BagError(f"bag {bag} has no {POINTCLOUD2} topic")
-    if len({c.topic for c in clouds}) > 1:
-        raise BagError(f"bag {bag} has several PointCloud2 topics ({', '.join(sorted({c.topic for c in clouds}))}): "
-                       "choose one with --topic")
-    return clouds[0]
 
 
 def _progress(total: int, enabled: bool) -> tqdm:
