@@ -14,8 +14,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
+from lpr_core.io.bags import open_bag
 from lpr_ros.messages import message_class
-from lpr_ros.replay import open_bag
 
 
 def play_bag(node: Node, bag: str | Path, rate: float = 1.0, topics: list[str] | None = None,

@@ -10,22 +10,21 @@ import sys
 import time
 from collections import Counter, deque
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager, suppress
+from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Connection
-from rosbags.typesys import Stores, get_typestore
 from tqdm import tqdm
 
 from lpr_core.config import NODE_PARAMS, DetectorConfig
 from lpr_core.detector import LoopClosureDetector
 from lpr_core.errors import LprError, MessageFormatError
 from lpr_core.files import atomic_write
+from lpr_core.io.bags import POINTCLOUD2, open_bag, points_connection
 from lpr_core.loops import LoopCandidate
-from lpr_core.io.bags import POINTCLOUD2, BagError, open_bag, points_connection  # noqa: F401 - BagError re-exported
 from lpr_core.scan import Scan, stamp_to_ns
 from lpr_core.sync import SensorInputs
 from msg_adapters.image import camera_info_to_intrinsics, image_to_rgb

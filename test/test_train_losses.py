@@ -86,3 +86,31 @@ def test_pair_masks_come_from_positions_with_an_ignored_band():
     assert list(index.positives(0)) == [1]
     batches = index.batches(4, np.random.default_rng(0))
     assert all(len(b) == 4 for b in batches) and batches
+
+
+def test_drifting_pseudo_labels_keep_positives_close_in_time_and_widen_the_negative_margin():
+    from lpr_core.datasets.base import PlaceSequence
+    from lpr_core.datasets.mining import PlaceIndex
+
+    class Odometry(PlaceSequence):
+        """A 1 km out-and-back drive with odometry poses (kiss-icp-like): 2 % drift, positives within 10 s."""
+
+        max_positive_gap_s = 10.0
+        drift_fraction = 0.02
+
+        def __init__(self) -> None:
+            xs = np.concatenate([np.arange(0, 500, 1.0), np.arange(500, 0, -1.0)])
+            self.name, self.group = "odometry", "odometry"
+            self.stamps_ns = (np.arange(len(xs)) * 0.1 * 1e9).astype(np.int64)
+            self.poses = np.tile(np.eye(4), (len(xs), 1, 1))
+            self.poses[:, 0, 3] = xs
+
+        def scan(self, i):
+            raise NotImplementedError
+
+    index = PlaceIndex([Odometry()], positive_m=3, negative_m=20)
+    assert all(abs(j - 10) <= 3 for j in index.positives(10))  # the return pass is 90 s later: not a positive
+    # frame 10 (x=10) and frame 960 (x=40 on the way back, 950 m later): 30 m apart but 19 m of drift margin
+    positive, negative = index.pair_masks([10, 960, 20])
+    assert not negative[0, 1] and not positive[0, 1]
+    assert not negative[0, 2]  # 10 m apart: the ignored band

@@ -132,7 +132,7 @@ class BagSequence(PlaceSequence):
     """The PointCloud2 scans of one bag topic, with odometry or KISS-ICP poses; scans are read on demand."""
 
     def __init__(self, folder: Path, poses: str, options: dict[str, Any], progress: bool = True) -> None:
-        from lpr_ros.replay import open_bag, points_connection
+        from lpr_core.io.bags import open_bag, points_connection
 
         self.folder = folder
         self.pose_source = poses
@@ -227,7 +227,7 @@ class BagSequence(PlaceSequence):
             raise IndexError(f"scan {i} of a {len(self.stamps_ns)}-scan bag sequence")
         number = int(self.index[i])
         if self._reader is None:
-            from lpr_ros.replay import open_bag
+            from lpr_core.io.bags import open_bag
 
             self._context = open_bag(self.folder)
             self._reader = self._context.__enter__()

@@ -36,6 +36,10 @@ class PlaceSequence(ABC):
     stamps_ns: np.ndarray
     poses: np.ndarray
     has_camera: bool = False
+    # Pseudo-labels (odometry, e.g. kiss-icp) drift: positives only this close in time (0: no limit), and negatives
+    # only beyond negative_m plus this fraction of the distance driven between the two scans.
+    max_positive_gap_s: float = 0.0
+    drift_fraction: float = 0.0
 
     def __len__(self) -> int:
         return len(self.stamps_ns)

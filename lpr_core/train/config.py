@@ -44,6 +44,7 @@ class TrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     sim: dict[str, Any] = field(default_factory=dict)  # options of sim: specs (scans, camera, randomize, spacing)
     validation_sim: dict[str, Any] = field(default_factory=dict)  # ... overridden for the validation specs
+    data_options: dict[str, Any] = field(default_factory=dict)  # other sources' options, by source (e.g. bag: {topic: /points})
 
     def __post_init__(self) -> None:
         if self.loss.name not in LOSSES:
@@ -60,12 +61,14 @@ class TrainConfig:
         augment = AugmentConfig.from_dict(values.pop("augment", {}) or {})
         sim = values.pop("sim", {}) or {}
         validation_sim = values.pop("validation_sim", {}) or {}
+        data_options = values.pop("data_options", {}) or {}
         return from_values(cls, values, "train", base=cls(loss=loss, augment=augment, sim=dict(sim),
-                                                          validation_sim=dict(validation_sim)))
+                                                          validation_sim=dict(validation_sim), data_options=dict(data_options)))
 
-    def data_options(self, validation: bool = False) -> dict[str, dict[str, Any]]:
+    def source_options(self, validation: bool = False) -> dict[str, dict[str, Any]]:
         """Per-source options for lpr_core.datasets.open_dataset (of the training or the validation specs)."""
-        return {"sim": {**self.sim, **(self.validation_sim if validation else {})}}
+        return {**{k: dict(v) for k, v in self.data_options.items()},
+                "sim": {**self.sim, **(self.validation_sim if validation else {})}}
 
 
 def train_config_path(model: str) -> Path:

@@ -29,7 +29,7 @@ from lpr_core.datasets.cache import PreparedCache, default_cache_root
 from lpr_core.datasets.mining import PlaceIndex
 from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
-from lpr_core.models import load_model
+from lpr_core.models import DescriptorModel, load_model
 from lpr_core.models.torch_model import TorchDescriptorModel
 from lpr_core.train.augment import augment
 from lpr_core.train.config import TrainConfig
@@ -57,11 +57,17 @@ def build_model(config: TrainConfig, params_file: str | None = None) -> TorchDes
     return model
 
 
-def describe_sequence(model: TorchDescriptorModel, cache: PreparedCache, sequence: PlaceSequence, batch: int = 16) -> np.ndarray:
-    """Descriptors (N x D) of every scan of a sequence, in eval mode, through the cache."""
+def describe_sequence(model: DescriptorModel, cache: PreparedCache, sequence: PlaceSequence, batch: int = 16) -> np.ndarray:
+    """Descriptors (N x descriptor size, flattened) of every scan of a sequence through the cache: a learned model
+    in eval mode through to_tensors() and embed(), a training-free one through describe()."""
+    rows = []
+    if not isinstance(model, TorchDescriptorModel):
+        for start in range(0, len(sequence), batch):
+            prepared = [cache.get(sequence, i) for i in range(start, min(start + batch, len(sequence)))]
+            rows.append(model.describe(prepared).reshape(len(prepared), -1))
+        return np.concatenate(rows) if rows else np.zeros((0, int(np.prod(model.descriptor_shape))), np.float32)
     was_training = model.network.training
     model.network.eval()
-    rows = []
     with torch.inference_mode():
         for start in range(0, len(sequence), batch):
             prepared = [cache.get(sequence, i) for i in range(start, min(start + batch, len(sequence)))]
@@ -99,8 +105,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
 
         model.torch_device = torch_device(device)
         model.network.to(model.torch_device)
-    train_seqs = open_datasets(list(config.data), options=config.data_options())
-    val_seqs = open_datasets(list(config.validation), options=config.data_options(validation=True))
+    train_seqs = open_datasets(list(config.data), options=config.source_options())
+    val_seqs = open_datasets(list(config.validation), options=config.source_options(validation=True))
     index = PlaceIndex(train_seqs, config.positive_m, config.negative_m, config.max_positive_gap_s, config.min_positive_gap_s)
     cache = PreparedCache(cache_root or default_cache_root(), model)
     _prepare_all(cache, train_seqs + val_seqs, progress)
