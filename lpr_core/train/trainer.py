@@ -145,6 +145,10 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
                 stats[k].append(info[k])
             step += 1
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", active=f"{info['active']:.2f}")
+            if not progress and len(losses) % 25 == 0:  # a log line now and then when there is no progress bar
+                rate = (time.monotonic() - started) / max(step, 1)
+                print(f"{config.model} epoch {epoch + 1} step {len(losses)}/{len(batches)}: loss "
+                      f"{np.mean(losses[-25:]):.4f}, {rate:.1f} s/step", file=sys.stderr, flush=True)
             if elapsed_before + time.monotonic() - started > budget_s:
                 out_of_time = True
                 break
