@@ -30,8 +30,10 @@ MAX_POINT_STEP = 2**31 - 1  # numpy's largest record
 
 def pointcloud2_to_scan(msg: Any) -> Scan:
     """PointCloud2 (rclpy or rosbags) -> Scan. An empty cloud gives an empty Scan; malformed ones raise MessageFormatError."""
-    stamp_ns = stamp_to_ns(_uint(msg.header.stamp, "sec", "header.stamp.sec", signed=True),
-                           _uint(msg.header.stamp, "nanosec", "header.stamp.nanosec"))
+    sec = _uint(msg.header.stamp, "sec", "header.stamp.sec", signed=True)
+    stamp_ns = stamp_to_ns(sec, _uint(msg.header.stamp, "nanosec", "header.stamp.nanosec"))
+    if stamp_ns < 0:  # ROS time starts at 0 (rclcpp::Time refuses less); keyframe stamps and seeds assume it
+        raise MessageFormatError(f"PointCloud2 header.stamp is negative ({sec} s)")
     height, width = _uint(msg, "height"), _uint(msg, "width")
     if width * height == 0:
         return Scan(points=np.empty((0, 3), dtype=np.float32), stamp_ns=stamp_ns, frame_id=str(msg.header.frame_id))
