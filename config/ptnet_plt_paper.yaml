@@ -1,9 +1,9 @@
 # PTNet-PLT at the paper's layout (lpr_core/models/ptnet_plt.py): the KPConv embedding and the first shifted-cube
 # attention stage on every one of the 20,000 raw points, then FPS + kNN + max-pool down to 4096, 1024 and 256 points.
 # The paper gives no widths, so they are the CPU default's (2.2M parameters, ~9 MB); what differs is the point count
-# per stage, and with it the time: exact FPS 20000 -> 4096 alone takes ~0.3 s here and kNN-16 of 20,000 points
-# ~40 ms, well beyond the 100 ms per scan of config/ptnet_plt.yaml (set fps_candidates, e.g. 8192, to run FPS on a
-# random subset). Use: loop_closure_node --ros-args --params-file config/ptnet_plt_paper.yaml
+# per stage, and with it the time: ~0.5 s of CPU per KITTI scan here (exact FPS 20000 -> 4096 ~0.14 s, kNN-16 and
+# KPConv of all 20,000 points ~0.16 s, the first attention stage ~80 ms), against <= 100 ms for config/ptnet_plt.yaml
+# (fps_candidates, e.g. 8192, runs FPS on a random subset). Use: --params-file config/ptnet_plt_paper.yaml
 /**:
   ros__parameters:
     model: ptnet_plt
@@ -11,6 +11,7 @@
     device: cpu                     # cpu, cuda, cuda:0, ...
     num_threads: 2                  # torch threads: the model must not starve the SLAM it serves
     distance_threshold: 0.0         # L2 between L2-normalised descriptors, in [0, 2]; 0: the checkpoint's calibrated one
+    candidate_threshold: 0.0           # with verification: candidates up to this go to ICP (0: distance_threshold)
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
@@ -18,6 +19,8 @@
     keyframe_rotation_deg: 10.0     # ... or this much rotation
     novelty_threshold: 0.05         # without odometry: a scan this close to the last keyframe (robot standing still) is skipped
     min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
+    odometry_drift: 0.05            # with odometry: a loop may move a keyframe this fraction of the distance driven ...
+    odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     lidar_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # LiDAR pose in the odometry's child frame: x y z roll pitch yaw
     verification: icp               # icp: verify candidates geometrically; none: descriptor only
     max_loop_rate_hz: 1.0           # at most this many published loops per second of message time (0: no limit)
@@ -37,10 +40,12 @@
       normalize: false              # the network takes metres
       seed: 0
     icp:                            # geometric verification (lpr_core/verify): accept on fitness and inlier RMSE
-      voxel_size_m: 0.5
+      voxel_size_m: 0.5             # stored keyframe clouds: one point per voxel
       max_correspondence_m: 1.0
       min_fitness: 0.5
-      max_rmse_m: 0.4
+      max_rmse_m: 0.3               # point-to-plane
+      min_structure_fitness: 0.35   # share of the query's non-ground points that lie on a match surface
+      max_translation_m: 8.0        # a loop is the same place: keyframes at most this far apart
     ptnet_plt:
       input_points: 20000                     # [P 20k+ raw points; C fixed size]
       descriptor_dim: 256                     # [C] = sum of stage_dims

@@ -6,7 +6,7 @@ in an 80 m crop, no ground removal, normalize false).
         canonical order (lexsort of x, y, z, I); per-point input [x, y, z, r, theta, phi, I] [P eq. 1], scaled to
         about [-1, 1]: x, y, z, r / coordinate_scale_m, theta / pi, phi / (pi / 2), I / intensity full scale
         stage-1 points: all N, or stage_points[0] of them chosen by a voxel grid (one point per stage1_voxel_m
-            voxel, then a seeded random pick / top-up) [C: FPS 20000 -> 4096 costs ~0.3 s here]
+            voxel, then a seeded random pick / top-up) [C: FPS 20000 -> 4096 costs ~0.14 s here]
         stage-2 points: FPS of the stage-1 points (or of a seeded random subset of fps_candidates of them) [P FPS];
             its FPS order makes stages 3 and 4 prefixes of it [R PTC-Net prefixes of one FPS order]
         points (B, N, 3) metric, reordered so that each stage is a prefix; features (B, 7, N) in the same order
@@ -19,11 +19,16 @@ in an 80 m crop, no ground removal, normalize false).
             -> shifted cube attention -> T_s tokens (token cross-attention, Gumbel-softmax hard assignment)
         descriptor: per stage, LayerNorm of its tokens, flatten (T_s * C_s), Linear -> stage_dims[s]; concat
             (256-d) [P project to one width and concatenate], L2-normalised (L2 distance in [0, 2]) [C]
+    CPU default (config/ptnet_plt.yaml): 20000 input points; stage 1: 4096 points x 32 channels, 4 m cubes, 8 tokens;
+    stage 2: 1024 x 64, 12 m, 4 tokens; stage 3: 256 x 128, 24 m, 2; stage 4: 64 x 256, 48 m, 1; each stage's
+    tokens flatten to 256 values -> 64; 2.22M parameters. config/ptnet_plt_paper.yaml: stages 20000/4096/1024/256.
 
 Intensity [C]: drivers publish it on different scales (KITTI float 0-1, Velodyne/Hesai/Livox 0-255, Ouster 16-bit
 0-65535). `intensity_scale` > 0 divides by that value; 0 (auto) detects the full scale per scan: the smallest of
 1, 255 and 65535 that is at least the scan's 99.9th intensity percentile (one stray value cannot flip it). The
-result is clipped to [0, 1]; a scan without intensity (or NaN values) reads 0.
+result is clipped to [0, 1]; a scan without intensity (or NaN values) reads 0. On the real scans: KITTI 1, VLP-16,
+NCLT HDL-32, Livox, MulRan Riverside 255; MulRan KAIST03's floats (3-20) also read as 0-255. A 16-bit sensor whose
+scans stay below 256 (dark scenes) would be taken for 8-bit: set intensity_scale: 65535 for it.
 
 Training (not here; the training issue): triplet margin loss L = sum max(D(a, p) - D(a, n) + M, 0) with Euclidean
 D [P eq. 2]; the margin M is not given: 0.2 [C]. The paper gives no batch size, learning rate, epochs, mining or

@@ -246,7 +246,8 @@ class TokenCrossAttention(nn.Module):
 
     def logits(self, normed: torch.Tensor) -> torch.Tensor:
         """(B, N, T) point-token similarities k q^T / sqrt(C), from layer-normed point rows (B, N, C)."""
-        q = self.query(self.norm_tokens(self.tokens))  # (T, C)
+        norm = self.norm_tokens  # functional: a Parameter passed into a module trips torch's module tracker (FLOP counts)
+        q = self.query(F.layer_norm(self.tokens, norm.normalized_shape, norm.weight, norm.bias, norm.eps))  # (T, C)
         return (self.key(normed) @ q.T) * (self.channels ** -0.5)
 
     def assignment(self, logits: torch.Tensor) -> torch.Tensor:
