@@ -78,6 +78,9 @@ RESTART_ONLY = ("num_threads", "camera_slop_s", "camera_extrinsic", "lidar_extri
 # Ranges where there is one (inclusive). validate() still checks what depends on other values.
 RANGES: dict[str, tuple[float, float]] = {
     "distance_threshold": (0.0, 100.0),
+    "candidate_threshold": (0.0, 100.0),
+    "odometry_drift": (0.0, 1.0),
+    "odometry_slack_m": (0.0, 1000.0),
     "exclusion_window_s": (0.0, 86400.0),
     "top_k": (1, 100),
     "keyframe_every_n": (1, 1000),

@@ -8,7 +8,8 @@
 - fuzz: generated PointCloud2 messages (hypothesis: random fields, datatypes, offsets, counts, point_step and
   row_step, endianness, truncated or oversized data, NaN/inf/huge values, huge, zero and negative sizes) through
   pointcloud2_to_scan as rosbags messages (which take any value), counting decoded ones, MessageFormatErrors and
-  anything else (a crash), RuntimeWarnings, and the process's RSS at the start and the end; then `--live` of them
+  anything else (a crash), RuntimeWarnings; the decoder's memory (RSS before and after decoding 500 generated
+  messages 20 times; the generating run's own RSS grows with hypothesis' bookkeeping); then `--live` of them
   as rclpy messages (field types enforced) through a running loop_closure_node: its counts, errors and RSS.
 - overload: the node's sustainable rate is measured (1 / its worker's p50 on the 300-scan simulated loop drive at
   5 Hz), then the drive is published, looped with increasing stamps, at factor x that rate for `minutes`, with the
@@ -21,6 +22,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -112,6 +114,35 @@ def check_scan(scan: Scan) -> str | None:
     if scan.time is not None and not np.isfinite(scan.time).all():
         return "time is not finite"
     return None
+
+
+def decoder_memory(count: int = 500, repeats: int = 20) -> tuple[float, float]:
+    """RSS (MB) before and after decoding `count` generated messages `repeats` times: the decoder alone (hypothesis'
+    own bookkeeping grows with the examples it generates, so the generating run's RSS says little)."""
+    import gc
+
+    from hypothesis import HealthCheck, Phase, given, settings
+
+    from msg_adapters.kit import rosbags_kit
+    from msg_adapters.pointcloud2 import pointcloud2_to_scan
+
+    batch: list[Any] = []
+
+    @settings(max_examples=count, deadline=None, database=None, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck))
+    @given(pointcloud2_messages(rosbags_kit(), bounded=False))
+    def collect(msg: Any) -> None:
+        batch.append(msg)
+
+    collect()
+    gc.collect()
+    before = rss_mb()
+    for _ in range(repeats):
+        for msg in batch:
+            with contextlib.suppress(MessageFormatError):
+                pointcloud2_to_scan(msg)
+    gc.collect()
+    return before, rss_mb()
 
 
 @dataclass
@@ -210,9 +241,12 @@ def fuzz_live(count: int, log_dir: Path) -> dict[str, Any]:
 
 def fuzz(messages: int, live: int, log_dir: Path) -> dict[str, Any]:
     adapter = fuzz_adapter(messages)
+    before, after = decoder_memory()
     result: dict[str, Any] = {"adapter": {"messages": adapter.messages, **adapter.outcomes,
                                           "rss_start_mb": round(adapter.rss_start_mb, 1),
                                           "rss_end_mb": round(adapter.rss_end_mb, 1),
+                                          "decoder_rss_before_mb": round(before, 1), "decoder_rss_after_mb": round(after, 1),
+                                          "decoder_decodes": 500 * 20,
                                           "crashes": adapter.crashes, "warnings": adapter.warnings}}
     if live:
         result["live"] = fuzz_live(live, log_dir)
