@@ -10,6 +10,7 @@
     device: cpu                     # cpu, cuda, cuda:0, ...
     num_threads: 2                  # torch threads: the model must not starve the SLAM it serves
     distance_threshold: 0.0         # L2 between L2-normalised descriptors, in [0, 2]; 0: the checkpoint's calibrated one
+    candidate_threshold: 0.0           # with verification: candidates up to this go to ICP (0: distance_threshold)
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
@@ -17,6 +18,8 @@
     keyframe_rotation_deg: 10.0     # ... or this much rotation
     novelty_threshold: 0.05         # without odometry: a scan this close to the last keyframe (robot standing still) is skipped
     min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
+    odometry_drift: 0.05            # with odometry: a loop may move a keyframe this fraction of the distance driven ...
+    odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     lidar_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # LiDAR pose in the odometry's child frame: x y z roll pitch yaw
     verification: icp               # icp: verify candidates geometrically; none: descriptor only
     max_loop_rate_hz: 1.0           # at most this many published loops per second of message time (0: no limit)
@@ -36,10 +39,12 @@
       normalize: false              # the network takes metres
       seed: 0
     icp:                            # geometric verification (lpr_core/verify): accept on fitness and inlier RMSE
-      voxel_size_m: 0.5
+      voxel_size_m: 0.5             # stored keyframe clouds: one point per voxel
       max_correspondence_m: 1.0
       min_fitness: 0.5
-      max_rmse_m: 0.4
+      max_rmse_m: 0.3               # point-to-plane
+      min_structure_fitness: 0.35   # share of the query's non-ground points that lie on a match surface
+      max_translation_m: 8.0        # a loop is the same place: keyframes at most this far apart
     ptnet_plt:
       input_points: 20000                     # [P 20k+ raw points; C fixed size]
       descriptor_dim: 256                     # [C] = sum of stage_dims

@@ -7,12 +7,15 @@
     device: cpu
     num_threads: 2                  # torch threads (learned models only)
     distance_threshold: 0.13        # reference SC threshold (typical 0.1-0.2); lower = fewer, surer candidates
+    candidate_threshold: 0.2           # with verification: candidates up to this go to ICP (0: distance_threshold)
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
     keyframe_distance_m: 1.0        # with odometry: a keyframe after this much travel (LIO-SAM, hdl_graph_slam: 1-2 m) ...
     keyframe_rotation_deg: 10.0     # ... or this much rotation
     novelty_threshold: 0.05         # without odometry: a scan this close to the last keyframe (robot standing still) is skipped
+    odometry_drift: 0.05            # with odometry: a loop may move a keyframe this fraction of the distance driven ...
+    odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
     lidar_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # LiDAR pose in the odometry's child frame: x y z roll pitch yaw
     verification: icp               # icp: verify candidates geometrically (relative pose + covariance); none: descriptor only
@@ -36,7 +39,9 @@
       voxel_size_m: 0.5             # stored keyframe clouds: one point per voxel
       max_correspondence_m: 1.0
       min_fitness: 0.5
-      max_rmse_m: 0.4
+      max_rmse_m: 0.3               # point-to-plane
+      min_structure_fitness: 0.35   # share of the query's non-ground points that lie on a match surface
+      max_translation_m: 8.0        # a loop is the same place: keyframes at most this far apart
     scan_context:
       num_rings: 20
       num_sectors: 60

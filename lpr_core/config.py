@@ -37,6 +37,7 @@ class DetectorConfig:
     device: str = "cpu"
     num_threads: int = 2  # torch threads of a learned model: it must not starve the SLAM it serves
     distance_threshold: float = 0.0  # the model's config file gives it (learned models: 0 = the checkpoint's calibrated one)
+    candidate_threshold: float = 0.0  # with verification: candidates up to this distance go to ICP (0: distance_threshold)
     exclusion_window_s: float = 30.0  # match only keyframes older than this, in message stamps
     top_k: int = 1  # at most this many loop candidates per query scan, best first
     keyframe_every_n: int = 1  # without odometry: every n-th scan is a keyframe
@@ -52,6 +53,8 @@ class DetectorConfig:
     verification: Literal["icp", "none"] = "icp"  # geometric verification of candidates against stored keyframe clouds
     max_loop_rate_hz: float = 1.0  # at most this many accepted loops per second of message time (LIO-SAM takes 1/s; 0: no limit)
     novelty_threshold: float = 0.0  # without odometry: a scan this close (descriptor distance) to the last keyframe is not one
+    odometry_drift: float = 0.05  # with odometry: a loop may put two keyframes this fraction of the distance driven ...
+    odometry_slack_m: float = 5.0  # ... plus this away from where odometry puts them (0 drift: no check)
     preprocessing: PreprocessConfig = field(default_factory=PreprocessConfig)
     icp: dict[str, Any] = field(default_factory=dict)  # `icp.*`: lpr_core.verify.VerificationConfig fields
     model_params: dict[str, Any] = field(default_factory=dict)
@@ -91,6 +94,8 @@ class DetectorConfig:
         cls = model_class(self.model)
         cls.check_preprocessing(cls.Params.from_dict(self.model, self.model_params), self.preprocessing)
         learned = cls.needs_checkpoint
+        if self.candidate_threshold < 0:
+            raise ConfigError(f"candidate_threshold must be >= 0 (got {self.candidate_threshold})")
         if self.distance_threshold < 0 or (not learned and self.distance_threshold == 0):
             raise ConfigError(f"distance_threshold must be positive (got {self.distance_threshold}); "
                               f"config/{self.model}.yaml gives the model's default")
@@ -106,8 +111,8 @@ class DetectorConfig:
             raise ConfigError(f"num_threads must be >= 1 (got {self.num_threads})")
         if self.camera_slop_s < 0:
             raise ConfigError(f"camera_slop_s must be >= 0 (got {self.camera_slop_s})")
-        if self.max_loop_rate_hz < 0 or self.novelty_threshold < 0:
-            raise ConfigError("max_loop_rate_hz and novelty_threshold must be >= 0")
+        if min(self.max_loop_rate_hz, self.novelty_threshold, self.odometry_drift, self.odometry_slack_m) < 0:
+            raise ConfigError("max_loop_rate_hz, novelty_threshold, odometry_drift and odometry_slack_m must be >= 0")
         from lpr_core.geometry import parse_extrinsic
 
         if self.camera_extrinsic:

@@ -102,6 +102,9 @@ class LoopClosureDetector:
         self._last_descriptor: np.ndarray | None = None
         self._last_loop_stamp_ns: int | None = None
         self._last_stamp_ns: int | None = None
+        self._travelled: dict[int, float] = {}  # keyframe id -> odometry distance driven before it (this session)
+        self._travelled_m = 0.0
+        self._last_keyframe_pose: np.ndarray | None = None
         self.use_database(database if database is not None else KeyframeDatabase(self.schema(), index=config.database_index))
 
     @classmethod
@@ -197,13 +200,18 @@ class LoopClosureDetector:
             reason = f"loop rate above max_loop_rate_hz {self.config.max_loop_rate_hz:g}"
             result.candidates = [replace(c, accepted=False, reason=reason) for c in result.candidates]
         elif result.candidates and cloud is not None:
-            result.candidates = self.verify(result.candidates, cloud)
+            result.candidates = self.verify(result.candidates, cloud, pose)
         if any(c.accepted for c in result.candidates):
             self._last_loop_stamp_ns = scan.stamp_ns
         result.seconds["verify"] = time.perf_counter() - t3
         self._index_of_id[keyframe_id] = self.database.add(descriptor, scan.stamp_ns, keyframe_id, pose=pose, key=key,
                                                            cloud=cloud)
         self.next_id += 1
+        if pose is not None:  # distance driven along the keyframes' odometry (for the drift allowance)
+            if self._last_keyframe_pose is not None:
+                self._travelled_m += float(np.linalg.norm(pose[:3, 3] - self._last_keyframe_pose[:3, 3]))
+            self._travelled[keyframe_id] = self._travelled_m
+            self._last_keyframe_pose = pose
         self.policy.accepted(pose)
         self._last_descriptor = descriptor
         result.keyframe_id = keyframe_id
@@ -215,7 +223,7 @@ class LoopClosureDetector:
         previous = self._last_stamp_ns
         session = self.database.start_new_session()
         self.policy = KeyframePolicy(self.config)
-        self._last_descriptor, self._last_loop_stamp_ns = None, None
+        self._last_descriptor, self._last_loop_stamp_ns, self._last_keyframe_pose = None, None, None
         return (f"the clock jumped back from {previous * 1e-9:.3f} s to {stamp_ns * 1e-9:.3f} s: "
                 f"starting session {session} (earlier keyframes stay matchable across sessions)")
 
@@ -240,8 +248,11 @@ class LoopClosureDetector:
         points = points[crop_mask(points, pre.min_range_m, pre.max_range_m)]
         return downsample_cloud(points, self.verification.voxel_size_m)
 
-    def verify(self, candidates: list[LoopCandidate], cloud: np.ndarray) -> list[LoopCandidate]:
-        """Verify candidates best first against their stored clouds; stop at the first accepted one."""
+    def verify(self, candidates: list[LoopCandidate], cloud: np.ndarray, pose: np.ndarray | None = None) -> list[LoopCandidate]:
+        """Verify candidates best first against their stored clouds; stop at the first accepted one. With odometry,
+        a candidate whose odometry places it farther than drift allows from where ICP puts it is refused (before ICP
+        when even the most generous drift cannot bring it within max_translation_m), and one that odometry places
+        nearby also gets the global seeds (FPFH + RANSAC, yaws) when the yaw hint's ICP fails."""
         from lpr_core.verify import verify_candidate
 
         judged = []
@@ -250,13 +261,45 @@ class LoopClosureDetector:
             if stored is None:
                 judged.append(replace(candidate, accepted=False, reason="match keyframe has no stored cloud"))
                 continue
+            odometry = self._odometry_offset(candidate, pose)
+            if odometry is not None and np.linalg.norm(odometry[0]) - odometry[1] > self.verification.max_translation_m:
+                judged.append(replace(candidate, accepted=False, reason=f"odometry puts the keyframes "
+                                      f"{np.linalg.norm(odometry[0]):.1f} m apart (drift allows {odometry[1]:.1f} m)"))
+                continue
             yaw = candidate.yaw_rad if np.isfinite(candidate.yaw_rad) else None
-            v = verify_candidate(cloud, stored, self.verification, yaw_hint=yaw)
+            # a candidate odometry places nearby is worth the global seeds when the descriptor's yaw hint fails
+            settings = self.verification if odometry is None else replace(self.verification, global_fallback=True)
+            v = verify_candidate(cloud, stored, settings, yaw_hint=yaw)
+            accepted, reason = v.accepted, v.reason
+            disagreement = np.linalg.norm(v.T_match_query[:3, 3] - odometry[0]) if odometry is not None else 0.0
+            if accepted and odometry is not None and disagreement > odometry[1]:
+                accepted, reason = False, f"ICP and odometry disagree by {disagreement:.1f} m (drift allows {odometry[1]:.1f} m)"
             judged.append(replace(candidate, fitness=v.fitness, inlier_rmse=v.inlier_rmse, T_match_query=v.T_match_query,
-                                  covariance=v.covariance, accepted=v.accepted, reason=v.reason))
-            if v.accepted:
+                                  covariance=v.covariance, accepted=accepted, reason=reason))
+            if accepted:
                 break
         return judged
+
+    def _odometry_offset(self, candidate: LoopCandidate, pose: np.ndarray | None) -> tuple[np.ndarray, float] | None:
+        """Where odometry puts the query keyframe in the match keyframe's frame (translation), and how far drift may
+        have moved it: odometry_slack_m + odometry_drift x the distance driven between them. None without odometry for
+        both, across sessions (their odometry frames differ) or with the check off."""
+        if self.config.odometry_drift <= 0 or pose is None or candidate.match_session != candidate.query_session:
+            return None
+        match_pose = self.pose_of(candidate.match_id)
+        driven = self._travelled.get(candidate.match_id)
+        if match_pose is None or driven is None or not np.isfinite(match_pose).all():
+            return None
+        offset = (np.linalg.inv(match_pose) @ pose)[:3, 3]
+        return offset, self.config.odometry_slack_m + self.config.odometry_drift * (self._travelled_m - driven)
+
+    @property
+    def candidate_threshold(self) -> float:
+        """The descriptor distance under which candidates are reported: distance_threshold, or with verification on
+        the looser candidate_threshold when it is set (ICP then decides)."""
+        if self.verification is not None and self.config.candidate_threshold > 0:
+            return max(self.config.candidate_threshold, self.threshold)
+        return self.threshold
 
     def _rate_limited(self, stamp_ns: int) -> bool:
         """Whether a loop at stamp_ns would exceed max_loop_rate_hz (message time) after the last accepted one."""
@@ -283,8 +326,9 @@ class LoopClosureDetector:
         order = np.argsort(distances, kind="stable")
         candidates = []
         session = self.database.session
+        limit = self.candidate_threshold
         for i in order[: self.config.top_k]:
-            if distances[i] >= self.threshold:
+            if distances[i] >= limit:
                 break
             m = matches[i]
             yaw = float(yaws[i]) if yaws is not None else float("nan")

@@ -29,7 +29,7 @@ def test_params_file_and_overrides_take_precedence_in_order(tmp_path):
     assert config.distance_threshold == 0.1
     assert config.preprocessing.max_range_m == 60.0
     assert config.model_params["num_sectors"] == 120
-    assert config.top_k == 1  # untouched: the model's default
+    assert config.top_k == 3  # untouched: the model's default
 
 
 def test_the_shipped_params_file_loads_as_the_node_would(tmp_path):

@@ -163,3 +163,20 @@ def test_saved_database_lets_a_later_session_match_at_once(real_data, tmp_path):
     result = second.process(Scan(scans[2].points, stamp_ns=1000 * SECOND))
     assert [(c.query_id, c.match_id) for c in result.loops] == [(len(scans), 2)]
     assert result.loops[0].match_session < result.loops[0].query_session
+
+
+def test_odometry_refuses_a_look_alike_place_far_from_where_it_says_we_are(real_data):
+    """The same scan seen twice is a perfect descriptor and ICP match. Odometry that puts the two keyframes 60 m
+    apart (5 % drift of 60 m driven plus 5 m allows 8 m) refuses it before ICP; 2 m apart, it is accepted."""
+    scan = kitti_frames(real_data)[0]
+    for offset_m, accepted in ((60.0, False), (2.0, True)):
+        detector = LoopClosureDetector(config())
+        odometry = PoseBuffer()
+        for k, x in enumerate((0.0, offset_m)):
+            pose = np.eye(4)
+            pose[0, 3] = x
+            odometry.add(k * 40 * SECOND, pose)
+            result = detector.process(Scan(scan.points, stamp_ns=k * 40 * SECOND), odometry)
+        assert len(result.candidates) == 1 and bool(result.loops) == accepted, result.candidates
+        if not accepted:
+            assert "odometry puts the keyframes 60.0 m apart" in result.candidates[0].reason

@@ -10,7 +10,8 @@ positive_m: 4.0                   # loop-closure protocol: same place within 3-5
 negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 1
-epochs: 8
+epochs: 20
+steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
 lr: 0.001                         # [C] the paper's 5e-6 suits its 20-epoch Oxford schedule, not a 60-minute CPU budget
 weight_decay: 0.0001
 time_budget_min: 60

@@ -10,7 +10,8 @@ positive_m: 4.0                   # loop-closure protocol: same place within 3-5
 negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 1
-epochs: 8
+epochs: 20
+steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
 lr: 0.001                         # [C] the paper: Adam 1e-4 halved every 5 of 30 epochs; a 60-minute CPU budget needs more
 weight_decay: 0.0001
 time_budget_min: 60

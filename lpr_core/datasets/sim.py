@@ -1,4 +1,6 @@
-"""`sim:SEED[:SENSOR[:TRAJECTORY]]`: a simulated drive made on the fly (lpr_core.sim), with ground-truth poses.
+"""`sim:SEED[:SENSOR[:TRAJECTORY]][@START_S]`: a simulated drive made on the fly (lpr_core.sim), with ground-truth
+poses. `@START_S` starts its stamps at START_S seconds: another session of the same world and route (another
+recording: other noise, lane wander and traffic), in the same group, so places match across the two.
 
 Options (from the training or evaluation config): scans, camera, randomize (draw the sensor mount, noise,
 intensity scale, parked cars, vegetation and traffic per seed, so a model cannot learn the simulator), spacing,
@@ -30,7 +32,8 @@ def parse(spec: str, options: dict[str, Any]):  # -> lpr_core.sim.SimConfig
     """The SimConfig a sim spec and its options name."""
     from lpr_core.sim import SimConfig
 
-    parts = spec[len(PREFIX):].split(":", 2)
+    body, at, start = spec[len(PREFIX):].partition("@")
+    parts = body.split(":", 2)
     try:
         seed = int(parts[0])
     except ValueError as exc:
@@ -44,6 +47,11 @@ def parse(spec: str, options: dict[str, Any]):  # -> lpr_core.sim.SimConfig
     if unknown:
         raise ConfigError(f"unknown simulator option(s) {', '.join(unknown)}; known: {', '.join(OPTIONS)}")
     values.update({OPTIONS[k]: v for k, v in options.items()})
+    if at:
+        try:
+            values["start_stamp_ns"] = round(float(start) * 1e9)
+        except ValueError as exc:
+            raise ConfigError(f"data spec {spec!r}: START_S after @ must be seconds") from exc
     known = {f.name for f in fields(SimConfig)}
     config = SimConfig(**{k: v for k, v in values.items() if k in known})
     config.validate()

@@ -1,8 +1,9 @@
 """The node's detector (descriptor stage + geometric verification) over pose-labelled sequences, scored like the
 live node would be: what it accepted, against the data's poses.
 
-Each scan's pose (ground truth, or the sequence's estimated poses) is handed to the detector as its odometry, so
-keyframes carry poses (for relocalization) and the odometry keyframe policy applies; `sessions` runs the sequences
+Each scan's pose (ground truth, or the sequence's estimated poses), or a drifting odometry made from it, or none, is
+handed to the detector as its odometry, so keyframes carry poses (for relocalization), the odometry keyframe
+policy applies and loops are checked against the odometry; `sessions` runs the sequences
 one after the other as separate sessions of one database (a second recording of the same place), so loops into the
 first session are relocalizations. A loop is true within tp_m of its match by the poses, false beyond fp_m.
 """
@@ -48,9 +49,28 @@ class DetectionScores:
                 f"candidates; {self.queries} keyframes, {ms:.1f} ms/scan median{reloc}")
 
 
+def drifted_poses(poses: np.ndarray, fraction: float) -> np.ndarray:
+    """Poses as an odometry that drifts: every step's translation scaled by 1 + fraction and turned by a yaw bias of
+    fraction / 10 rad per metre (2 %: 1.1 degrees per 100 m... of heading error growing along the path)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.empty_like(poses)
+    out[0] = poses[0]
+    for k in range(1, len(poses)):
+        step = np.linalg.inv(poses[k - 1]) @ poses[k]
+        metres = float(np.linalg.norm(step[:3, 3]))
+        noisy = step.copy()
+        noisy[:3, 3] *= 1.0 + fraction
+        noisy[:3, :3] = Rotation.from_euler("z", fraction / 10 * metres).as_matrix() @ step[:3, :3]
+        out[k] = out[k - 1] @ noisy
+    return out
+
+
 def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence], sessions: bool = False,
-                     tp_m: float = 3.0, fp_m: float = 20.0) -> tuple[DetectionScores, list[LoopCandidate]]:
-    """Run one detector over the sequences in order (one database), and score every judged candidate."""
+                     tp_m: float = 3.0, fp_m: float = 20.0, odometry: str = "poses", drift: float = 0.02
+                     ) -> tuple[DetectionScores, list[LoopCandidate]]:
+    """Run one detector over the sequences in order (one database), and score every judged candidate against the
+    sequences' poses. odometry: "poses" (the poses themselves), "drifted" (drifted_poses(poses, drift)) or "none"."""
     detector = LoopClosureDetector(config)
     positions: dict[int, np.ndarray] = {}  # keyframe id -> position (in the shared frame of the sequences' group)
     session_of: dict[int, int] = {}
@@ -59,12 +79,13 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
     for n, sequence in enumerate(sequences):
         if n and sessions:
             detector.database.start_new_session()
-        odometry = PoseBuffer(max_gap_ns=0)
+        buffer = PoseBuffer(max_gap_ns=0)
+        odometry_poses = drifted_poses(sequence.poses, drift) if odometry == "drifted" else sequence.poses
         for i in range(len(sequence)):
             scan = sequence.scan(i)
-            odometry.add(scan.stamp_ns, sequence.poses[i])
+            buffer.add(scan.stamp_ns, odometry_poses[i])
             t0 = time.perf_counter()
-            result = detector.process(scan, odometry)
+            result = detector.process(scan, None if odometry == "none" else buffer)
             scores.seconds_per_scan.append(time.perf_counter() - t0)
             if result.keyframe_id is None:
                 continue

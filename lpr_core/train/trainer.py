@@ -110,6 +110,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     index = PlaceIndex(train_seqs, config.positive_m, config.negative_m, config.max_positive_gap_s, config.min_positive_gap_s)
     cache = PreparedCache(cache_root or default_cache_root(), model)
     _prepare_all(cache, train_seqs + val_seqs, progress)
+    started = time.monotonic()  # the time budget is for training: preparing samples is a one-time cost (cached)
 
     optimiser = torch.optim.AdamW(model.network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     state_path = out / "state.pt"
@@ -123,6 +124,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(config.epochs, 1), last_epoch=epoch - 1) \
         if epoch else torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(config.epochs, 1))
     validation: dict[str, float] = _last_validation(out)
+    first_step = step
     budget_s = config.time_budget_min * 60
     while epoch < config.epochs:
         rng = np.random.default_rng([config.seed, epoch])
@@ -146,7 +148,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
             step += 1
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", active=f"{info['active']:.2f}")
             if not progress and len(losses) % 25 == 0:  # a log line now and then when there is no progress bar
-                rate = (time.monotonic() - started) / max(step, 1)
+                rate = (time.monotonic() - started) / max(step - first_step, 1)
                 print(f"{config.model} epoch {epoch + 1} step {len(losses)}/{len(batches)}: loss "
                       f"{np.mean(losses[-25:]):.4f}, {rate:.1f} s/step", file=sys.stderr, flush=True)
             if elapsed_before + time.monotonic() - started > budget_s:

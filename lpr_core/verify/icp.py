@@ -57,6 +57,8 @@ class VerificationConfig:
     min_fitness: float = 0.5  # accept: at least this share of query points has a match point within max_correspondence_m
     max_rmse_m: float = 0.3  # accept: ... the point-to-plane RMSE of those pairs is at most this (m)
     min_structure_fitness: float = 0.35  # accept: ... and at least this share of the query's structure points fits
+    max_translation_m: float = 8.0  # accept: ... and the keyframes lie at most this far apart (a loop is the same place:
+    #   a narrow-FOV sensor aligns scans 20 m apart along a street, a valid edge but not a revisit)
     structure_max_normal_z: float = 0.6  # structure points: |normal z| below this in the query frame (not ground)
     structure_distance_m: float = 0.1  # a structure point fits when within this of a match surface (point-to-plane)
     yaw_seeds: int = 8  # without a yaw hint: also try ICP from this many evenly spaced yaws (0: FPFH + RANSAC only)
@@ -76,6 +78,7 @@ class VerificationConfig:
 
     def __post_init__(self) -> None:
         positive = ("voxel_size_m", "normal_radius_m", "coarse_voxel_m", "max_correspondence_m", "max_rmse_m",
+                    "max_translation_m",
                     "structure_distance_m", "icp_relative_change", "fpfh_radius_m", "ransac_distance_m",
                     "covariance_scale", "min_variance")
         for name in positive:
@@ -204,6 +207,8 @@ class _Pair:
             reason = f"point-to-plane rmse {plane_rmse:.2f} m > {c.max_rmse_m:.2f} m"
         elif structure_fitness < c.min_structure_fitness:
             reason = f"structure fitness {structure_fitness:.2f} < {c.min_structure_fitness:.2f}"
+        elif not np.linalg.norm(T[:3, 3]) <= c.max_translation_m:
+            reason = f"keyframes {np.linalg.norm(T[:3, 3]):.1f} m apart > max_translation_m {c.max_translation_m:g}"
         else:
             reason = "ok"
         covariance = point_to_plane_covariance(information, residuals, c.covariance_scale, c.min_variance, c.max_variance)

@@ -22,6 +22,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE", help="override one parameter")
     parser.add_argument("--sessions", action="store_true", help="each DATA is a later session of the same place")
     parser.add_argument("--split", action="store_true", help="npz DATA: its first and second halves as two sessions")
+    parser.add_argument("--odometry", choices=("poses", "drifted", "none"), default="poses",
+                        help="what the detector gets as odometry: the data's poses, a drifting odometry made from them "
+                             "(--drift), or none (default %(default)s)")
+    parser.add_argument("--drift", type=float, default=0.02,
+                        help="drifted odometry: scale error and yaw bias (default %(default)s)")
     parser.add_argument("--out", help="CSV of every judged candidate (as lpr replay writes it)")
 
 
@@ -39,9 +44,11 @@ def run(args: argparse.Namespace) -> int:
             sequences += [s for half in halves for s in half]
         else:
             sequences += open_dataset(spec)
-    scores, judged = detect_sequences(config, sequences, sessions=args.sessions or args.split)
+    scores, judged = detect_sequences(config, sequences, sessions=args.sessions or args.split, odometry=args.odometry,
+                                      drift=args.drift)
     names = ", ".join(s.name for s in sequences)
-    print(f"{config.model} (verification {config.verification}, threshold {config.distance_threshold:g}) on {names}:")
+    print(f"{config.model} (verification {config.verification}, threshold {config.distance_threshold:g}, odometry "
+          f"{args.odometry}{f' {args.drift:g}' if args.odometry == 'drifted' else ''}) on {names}:")
     print(scores.text())
     if args.out:
         write_candidates_csv(args.out, judged)

@@ -1,0 +1,20 @@
+# Training of PTNet-PLT for `lpr train --model ptnet_plt` (the architecture and preprocessing: config/ptnet_plt.yaml).
+# Simulated drives only (the shipped checkpoint must not be trained on KITTI/MulRan, CC BY-NC-SA): three sensors,
+# randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
+model: ptnet_plt
+data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
+validation: ["sim:900:hdl64"]     # held out: another world, never trained on
+sim: {scans: 500, camera: false, randomize: true}
+validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
+positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
+negative_m: 20.0                  # ... different beyond 20 m
+batch_size: 16
+pairs_per_anchor: 1
+epochs: 20
+steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
+lr: 0.001                         # [C] the paper gives none
+weight_decay: 0.0001
+time_budget_min: 60
+validation_window_s: 10.0
+loss: {name: triplet, margin: 0.2}   # [P] triplet margin loss; margin [C]
+augment: {rotation_deg: 180.0, unit: 50.0}   # full yaw; metric points: jitter and translation in units of 50 m
