@@ -342,7 +342,7 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
     kit = rclpy_kit()
     for lap, stamp_s in enumerate((100.0, 200.0)):
         pose = np.eye(4)
-        pose[:3, 3] = (10.0 * lap, 5.0, 0.0)  # odometry drifted 10 m between the laps
+        pose[:3, 3] = (4.0 * lap, 5.0, 0.0)  # odometry drifted 4 m between the laps (within odometry_slack_m)
         client.odom_pub.publish(pose_to_odometry(pose, kit, int(stamp_s * SECOND), frame_id="map"))
         time.sleep(0.2)
         client.points_pub.publish(cloud(kitti_scans[0], int(stamp_s * SECOND)))
@@ -354,7 +354,7 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
     edge = markers[-1].markers[0]
     assert edge.header.frame_id == "map"
     assert (edge.header.stamp.sec, edge.header.stamp.nanosec) == (200, 0)  # the query scan's stamp, not wall time
-    assert [(p.x, p.y) for p in edge.points] == [(10.0, 5.0), (0.0, 5.0)]  # query then match
+    assert [(p.x, p.y) for p in edge.points] == [(4.0, 5.0), (0.0, 5.0)]  # query then match
 
 
 def stored_stamps(database: Path) -> list[int]:
