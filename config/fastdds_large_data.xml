@@ -14,8 +14,9 @@
   is handed over whole in memory. UDPv4 stays for discovery and for other hosts. ROS_AUTOMATIC_DISCOVERY_RANGE
   (LOCALHOST too) keeps working: rmw_fastrtps only sets the discovery locators and peers, not these transports.
 
-  Measured (lpr bench transport): 300 simulated HDL-64 clouds published best effort at 10 Hz to the node's
-  sensor-data subscription; see the README for the figures without and with this profile.
+  Measured (python -m lpr_ros.benchmarks.transport): 300 simulated HDL-64 clouds (2.6 MB) published best effort
+  at 10 Hz to the node's sensor-data subscription on one host: 63 of 300 arrived with Fast DDS's defaults, 300 of
+  300 with this profile (and the node's loop closures equal those of the same detector offline).
 
   Shared memory lives in /dev/shm: each participant of a process with this profile maps a segment of this size
   (pages are used as written). Docker's default /dev/shm is 64 MB: run containers with `shm-size: 1gb` or

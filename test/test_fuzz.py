@@ -78,7 +78,7 @@ def test_impossible_sizes_are_refused_by_name(name: str, value: int) -> None:
 def test_a_negative_stamp_is_refused() -> None:
     msg = scan_to_pointcloud2(Scan(np.ones((4, 3), np.float32), stamp_ns=0), rosbags_kit())
     msg.header.stamp.sec = -467368  # a broken bridge; seeding and keyframe stamps assume ROS time >= 0
-    with pytest.raises(MessageFormatError, match="header.stamp is negative"):
+    with pytest.raises(MessageFormatError, match=r"header\.stamp is negative"):
         pointcloud2_to_scan(msg)
 
 
