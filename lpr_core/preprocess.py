@@ -92,7 +92,7 @@ class Preprocessor:
 
     def __call__(self, scan: Scan) -> PreparedScan:
         c = self.config
-        rng = np.random.default_rng([c.seed, scan.stamp_ns & 0xFFFFFFFF, scan.stamp_ns >> 32])
+        rng = np.random.default_rng([c.seed, scan.stamp_ns & 0xFFFFFFFF, (scan.stamp_ns >> 32) & 0xFFFFFFFF])
         points = np.asarray(scan.points, dtype=np.float32)
         intensity = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float32)
 

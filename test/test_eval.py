@@ -5,6 +5,7 @@ runs on a simulated sequence and is skipped, with its reason, where scans are no
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 from pathlib import Path
 
@@ -88,6 +89,11 @@ def test_simulated_loop_scan_context_and_histogram_close_the_loop(tmp_path: Path
     assert any(p.name.startswith("pr_") and p.stat().st_size > 1000 for p in written)
 
 
+NEEDS_MAP_CLOSURES = pytest.mark.skipif(importlib.util.find_spec("map_closures.voxel_map") is None,
+                                        reason="map-closures >= 2.1 (numpy >= 2.1) is not installed")
+
+
+@NEEDS_MAP_CLOSURES
 def test_map_closures_builds_local_maps_and_gives_each_scan_one_candidate() -> None:
     sequence, = open_dataset("sim:1:vlp16:tour", options={"sim": {"scans": 30, "camera": False}})
     outcome = map_closures_sequence(sequence, map_length_m=5.0, exclusion_window_s=1.0, progress=False)
@@ -112,6 +118,7 @@ class _Parked(PlaceSequence):
         raise NotImplementedError
 
 
+@NEEDS_MAP_CLOSURES
 def test_map_closures_scans_without_a_closure_are_never_reported() -> None:
     sequence = _Parked()
     distance = np.full((61, 61), np.inf)

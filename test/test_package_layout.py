@@ -47,7 +47,9 @@ def test_package_xml_is_format_3_with_the_ros_dependencies():
 
 
 def test_colcon_installs_the_executables_config_launch_and_ament_index_entry(colcon_install):
-    for path in ("lib/lpr_ros/loop_closure_node", "lib/lpr_ros/lpr", "share/lpr_ros/package.xml",
+    for path in ("lib/lpr_ros/loop_closure_node", "lib/lpr_ros/loop_closure_lifecycle_node", "lib/lpr_ros/lpr",
+                 "share/lpr_ros/config/fastdds_large_data.xml", "share/lpr_ros/config/lpr_ros.rviz",
+                 "share/lpr_ros/config/train/fgf_net.yaml", "share/lpr_ros/package.xml",
                  "share/lpr_ros/config/scan_context.yaml", "share/lpr_ros/launch/loop_closure.launch.py",
                  "share/ament_index/resource_index/packages/lpr_ros"):
         assert (colcon_install / path).is_file(), f"{path} missing from the colcon install"

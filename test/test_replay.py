@@ -57,7 +57,7 @@ def test_replay_reports_the_drives_revisits_with_high_precision(drive_dir, tmp_p
     assert scores.false_positives == 0 and scores.true_positives >= 20, scores.text()
     assert scores.recall > 0.25, scores.text()  # VLP-16's 16 beams give sparse descriptors: fewer loops, all real
     for q, m, _, _, distance in rows:
-        assert q - m > SIM_PROTOCOL.exclusion_window_s and 0 <= distance < 0.13
+        assert q - m > SIM_PROTOCOL.exclusion_window_s and 0 <= distance < 0.2  # candidate_threshold: ICP decides
 
 
 def test_the_live_node_reports_what_replay_reports(drive_dir, ros_domain, tmp_path):

@@ -48,8 +48,8 @@ class SimConfig:
     camera_render_stride: int = 2  # one camera ray per stride x stride pixels, upsampled (1: one per pixel)
     scan_spacing_m: float = 1.0
     motion_distortion: bool = True
-    odom_scale_error: float = 0.02  # magnitude; the sign is drawn per seed
-    odom_yaw_bias_deg_s: float = 0.05  # magnitude; the sign is drawn per seed
+    odom_scale_error: float = 0.01  # magnitude; the sign is drawn per seed (a scale error loops cannot correct)
+    odom_yaw_bias_deg_s: float = 0.2  # magnitude; the sign is drawn per seed (heading drift: what loops correct)
     # The first scan's stamp. It also names the session: another start gives the same world and route with other
     # sensor noise, lane wander, odometry drift and traffic (a second recording of the same streets).
     start_stamp_ns: int = START_STAMP_NS

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from lpr_core.timing import Timing
 
-SUITES = ("conversion", "sim", "database", "pipeline", "nn_blocks", "models", "verify")
+SUITES = ("conversion", "sim", "database", "pipeline", "nn_blocks", "models", "verify", "transport", "soak")
 
 
 @dataclass(frozen=True)
