@@ -9,7 +9,7 @@ import sys
 
 from lpr_core.errors import LprError
 
-COMMANDS = ("sim", "replay", "play", "descriptors", "models", "train", "eval", "detect", "graph", "bench")
+COMMANDS = ("sim", "replay", "play", "descriptors", "models", "train", "eval", "detect", "graph", "db", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
