@@ -2,7 +2,7 @@
 
     ros2 launch lpr_ros loop_closure.launch.py                                  # Scan Context, config/scan_context.yaml
     ros2 launch lpr_ros loop_closure.launch.py params_file:=fgf_net.yaml        # FGF-Net: the model comes from the file
-    ros2 launch lpr_ros loop_closure.launch.py model:=fgf_net points:=/velodyne_points odom:=/odometry/imu rviz:=true
+    ros2 launch lpr_ros loop_closure.launch.py model:=fgf_net points:=/velodyne_points odom:=/lio_sam/mapping/odometry rviz:=true
     ros2 launch lpr_ros loop_closure.launch.py namespace:=robot1 use_sim_time:=true params_file:=/path/to/mine.yaml
 
 Arguments:

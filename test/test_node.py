@@ -339,6 +339,9 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
     client.node.create_subscription(MarkerArray, "/loop_closure_node/markers", markers.append, 10)
     node = node_factory("-p", RELIABLE)
     assert client.wait_for_subscriber(), node.output()
+    deadline = time.monotonic() + 30  # the odometry subscription is discovered on its own: the first pose must not be lost
+    while client.odom_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
     kit = rclpy_kit()
     for lap, stamp_s in enumerate((100.0, 200.0)):
         pose = np.eye(4)
