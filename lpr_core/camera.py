@@ -49,12 +49,20 @@ class _Image:
 class CameraPairing:
     """Recent images and the latest intrinsics; frame_for(stamp) gives the CameraFrame of the image nearest in
     stamp within `slop_s` (None when there is none: the scan is skipped and counted). Thread-safe: images arrive
-    on the executor, scans are paired on the worker."""
+    on the executor, scans are paired on the worker.
 
-    def __init__(self, extrinsic: tuple[float, ...] | list[float], slop_s: float, maxlen: int = 30) -> None:
+    Beyond the newest `maxlen` images, an image is kept while a scan still waiting may pair with it (stamped after
+    `hold_from(stamp)`, the oldest scan not yet paired), up to `max_bytes` of images: a slow model that lags behind
+    the camera still finds each scan's own image instead of a later one."""
+
+    def __init__(self, extrinsic: tuple[float, ...] | list[float], slop_s: float, maxlen: int = 30,
+                 max_bytes: int = 1 << 30) -> None:
         self.T_cam_lidar = invert_pose(parse_extrinsic(extrinsic, "camera_extrinsic"))
         self.slop_ns = round(slop_s * 1e9)
         self.maxlen = maxlen
+        self.max_bytes = max_bytes
+        self._hold_from_ns: int | None = None
+        self._bytes = 0
         self._stamps: list[int] = []
         self._images: list[_Image] = []
         self._K: np.ndarray | None = None
@@ -65,13 +73,28 @@ class CameraPairing:
         with self._lock:
             self._K, self._D = np.asarray(K, dtype=np.float64), np.asarray(D, dtype=np.float64)
 
+    def has_intrinsics(self) -> bool:
+        return self._K is not None
+
+    def hold_from(self, stamp_ns: int) -> None:
+        """The oldest scan still to be paired is stamped stamp_ns: images before it (less the slop) may go."""
+        with self._lock:
+            self._hold_from_ns = stamp_ns - self.slop_ns
+            self._evict()
+
     def add_image(self, stamp_ns: int, image: np.ndarray) -> None:
         with self._lock:
             i = bisect.bisect_right(self._stamps, stamp_ns)
             self._stamps.insert(i, stamp_ns)
             self._images.insert(i, _Image(stamp_ns, image))
-            if len(self._stamps) > self.maxlen:
-                del self._stamps[0], self._images[0]
+            self._bytes += image.nbytes
+            self._evict()
+
+    def _evict(self) -> None:
+        while len(self._stamps) > self.maxlen and (self._bytes > self.max_bytes or self._hold_from_ns is None
+                                                   or self._stamps[0] < self._hold_from_ns):
+            self._bytes -= self._images[0].image.nbytes
+            del self._stamps[0], self._images[0]
 
     def frame_for(self, stamp_ns: int) -> tuple[CameraFrame | None, str]:
         """The CameraFrame to pair with a scan at stamp_ns, or None and why not."""

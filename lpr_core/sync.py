@@ -2,12 +2,14 @@
 image nearest in stamp. The live node and `lpr replay` share this rule, so a keyframe gets the same pose and the
 same image live as offline.
 
-- Odometry: once any odometry arrived, a scan is ready when odometry stamped at or after the end of its sweep (the
-  stamp plus its largest per-point time) has arrived, so its pose and the motion that deskews it are interpolated
-  between the same two odometry poses whenever it is processed; the node waits at most sync_wait_s of wall time,
-  replay at most sync_wait_s of message time.
-- Camera: a scan is ready when an image stamped at or after (stamp - camera_slop_s) arrived and either one stamped
-  after the scan arrived or the slop has passed; it is paired with the nearest image within camera_slop_s.
+- Odometry: a scan is ready when odometry stamped at or after the end of its sweep (the stamp plus its largest
+  per-point time) has arrived, so its pose and the motion that deskews it are interpolated between the same two
+  odometry poses whenever it is processed; the node waits at most sync_wait_s of wall time, replay at most
+  sync_wait_s of message time. Until the first odometry arrives the first scans wait for it too (the first scan of
+  a bag usually comes just before its odometry); once a scan has waited in vain (`odometry_absent()`), scans go on
+  without odometry at once, so a user without odometry pays the wait once.
+- Camera: a scan is ready once the camera intrinsics and an image stamped at or after the scan arrived; it is
+  paired with the nearest image within camera_slop_s.
 Poses come out as LiDAR poses: the odometry's child-frame pose times the LiDAR's pose in that frame (identity when
 the child frame is the scan's frame).
 """
@@ -41,6 +43,12 @@ class SensorInputs:
         self.slop_ns = round(config.camera_slop_s * 1e9)
         self.odom_frame = ""
         self._latest_image_ns: int | None = None
+        self.expects_odometry = True
+
+    def odometry_absent(self) -> None:
+        """A scan waited sync_wait_s without any odometry ever arriving: stop waiting for it (until one arrives)."""
+        if self.poses.latest_stamp_ns() is None:
+            self.expects_odometry = False
 
     def add_odometry(self, stamp_ns: int, pose: np.ndarray, frame_id: str, child_frame_id: str) -> None:
         """An odometry pose of child_frame_id in frame_id."""
@@ -67,10 +75,15 @@ class SensorInputs:
     def ready(self, scan: Scan) -> bool:
         """Whether everything that can still arrive for this scan has arrived."""
         latest_odom = self.poses.latest_stamp_ns()
-        if latest_odom is not None and latest_odom < sweep_end_ns(scan):
+        if latest_odom is None:
+            if self.expects_odometry:
+                return False
+        elif latest_odom < sweep_end_ns(scan):
             return False
-        stamp_ns = scan.stamp_ns
-        return not (self.camera is not None and (self._latest_image_ns is None or self._latest_image_ns < stamp_ns))
+        if self.camera is None:
+            return True
+        latest_image = self._latest_image_ns
+        return self.camera.has_intrinsics() and latest_image is not None and latest_image >= scan.stamp_ns
 
     def camera_frame(self, stamp_ns: int) -> tuple[CameraFrame | None, str]:
         """The image to pair with a scan (None and why when there is none within camera_slop_s)."""

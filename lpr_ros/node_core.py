@@ -436,6 +436,8 @@ class LoopClosureCore:
 
     def _process(self, arrival: float, msg: PointCloud2) -> None:
         t0 = time.monotonic()
+        if self.inputs.camera is not None:  # newer scans wait in the queue: keep their images, drop older ones
+            self.inputs.camera.hold_from(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
         if self.paused:
             self._count("paused")
             return
@@ -448,6 +450,7 @@ class LoopClosureCore:
         deadline = time.monotonic() + self.settings.sync_wait_s  # the odometry (and image) stamped after the scan
         while self._running and not self.inputs.ready(scan) and time.monotonic() < deadline:
             time.sleep(0.002)
+        self.inputs.odometry_absent()
         if self.inputs.camera is not None:
             scan.camera, why = self.inputs.camera_frame(scan.stamp_ns)
             if scan.camera is None:

@@ -123,6 +123,7 @@ def paired_scans(bag: str | Path, config: DetectorConfig, needs_camera: bool, to
         points = points_connection(reader.connections, topic, Path(bag))
         summary.topic = points.topic
         inputs = SensorInputs(config, needs_camera)
+        inputs.expects_odometry = any(c.msgtype == ODOMETRY for c in reader.connections)
         others = [c for c in reader.connections if c.msgtype in (ODOMETRY,) or
                   (inputs.camera is not None and c.msgtype in (IMAGE, CAMERA_INFO))]
         bar = _progress(points.msgcount, progress)
@@ -147,6 +148,8 @@ def paired_scans(bag: str | Path, config: DetectorConfig, needs_camera: bool, to
                     summary.malformed[f"undecodable CDR ({type(exc).__name__}: {exc})"] += 1
             newest = pending[-1].stamp_ns if pending else 0
             while pending and (inputs.ready(pending[0]) or newest - pending[0].stamp_ns > wait_ns):
+                if not inputs.ready(pending[0]):
+                    inputs.odometry_absent()
                 yield paired(pending.popleft())
         while pending:
             yield paired(pending.popleft())

@@ -167,3 +167,33 @@ def test_pose_that_is_not_rigid_is_refused(kit: MessageKit) -> None:
         pose_to_odometry(np.diag([2.0, 1.0, 1.0, 1.0]), kit, 0)
     with pytest.raises(MessageFormatError, match="4x4"):
         pose_to_odometry(np.eye(3), kit, 0)
+
+
+def test_a_lagging_scan_still_pairs_with_its_own_image_and_old_images_go() -> None:
+    from lpr_core.camera import CameraPairing
+
+    pairing = CameraPairing([0, 0, 0, 0, 0, 0], slop_s=0.05, maxlen=5)
+    pairing.add_intrinsics(np.eye(3), np.zeros(5))
+    pairing.hold_from(1_000_000_000)  # the worker is on the scan at 1.0 s; scans after it are queued
+    image = np.zeros((4, 6, 3), np.uint8)
+    for i in range(40):  # the camera runs 4 s ahead of the worker
+        pairing.add_image(1_000_000_000 + i * 100_000_000, image + i)
+    frame, why = pairing.frame_for(1_200_000_000)
+    assert frame is not None and frame.stamp_ns == 1_200_000_000 and frame.image[0, 0, 0] == 2, why
+    pairing.hold_from(4_000_000_000)  # the worker caught up: images older than its scan (less the slop) go
+    assert pairing.frame_for(1_200_000_000)[0] is None
+    assert pairing.frame_for(4_000_000_000)[0].stamp_ns == 4_000_000_000
+    for i in range(40, 60):
+        pairing.add_image(1_000_000_000 + i * 100_000_000, image)
+    assert len(pairing._stamps) == 30  # from 4.0 s on: what queued scans may still pair with
+
+
+def test_images_are_not_kept_beyond_max_bytes() -> None:
+    from lpr_core.camera import CameraPairing
+
+    image = np.zeros((100, 100, 3), np.uint8)
+    pairing = CameraPairing([0, 0, 0, 0, 0, 0], slop_s=0.05, maxlen=5, max_bytes=20 * image.nbytes)
+    pairing.hold_from(0)
+    for i in range(100):
+        pairing.add_image(i * 100_000_000, image)
+    assert len(pairing._stamps) == 20
