@@ -694,3 +694,5 @@ def run_node(make_node: Callable[[], Node], executable: str, argv: list[str] | N
         return 0 if saved else 1
     finally:
         rclpy.try_shutdown()
+        for sig in (signal.SIGINT, signal.SIGTERM):  # saved and shut down: a late signal must not kill the exit
+            signal.signal(sig, signal.SIG_IGN)  # (Python's finalization resets its own handlers to SIG_DFL, not SIG_IGN)

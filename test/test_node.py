@@ -459,17 +459,16 @@ def test_a_clock_jumping_back_starts_a_new_session_with_a_warning(node_factory, 
 
 def test_a_second_sigint_during_the_final_save_lets_it_finish(node_factory, client, tmp_path):
     database = tmp_path / "map.lprdb"
-    node = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", "-p", "novelty_threshold:=0.0")
+    node = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", "-p", "novelty_threshold:=0.0",
+                        "-p", "queue_size:=100")  # a burst at 20 Hz: no scan may be dropped
     assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
     sent = publish_laps(client, sim_scans(), laps=1, start_ns=0, period_s=0.05)
     client.wait_until(lambda d: d["database_size"] == str(sent), timeout=60)
     node.proc.send_signal(signal.SIGINT)
     assert node.wait_for_output(f"saving {sent} keyframes", timeout=30), node.output()
-    again = node.proc.poll() is None
-    if again:
-        node.proc.send_signal(signal.SIGINT)  # impatient: Ctrl-C again while it saves
-    assert node.stop() == 0, node.output()
+    if node.proc.poll() is None:
+        node.proc.send_signal(signal.SIGINT)  # impatient: Ctrl-C again while it saves (or tears down after it)
+    assert node.stop() == 0, node.output()  # logged ("finishing the save first") or ignored, never the end of it
     assert f"saved {sent} keyframes" in node.output()
-    assert not again or "SIGINT while stopping: finishing the save first" in node.output()
     assert len(stored_stamps(database)) == sent
     assert not [p.name for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]  # nothing half written left
