@@ -95,6 +95,7 @@ def plot_graph(path: Path, stamps: list[int], odometry: np.ndarray, optimized: n
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
     from lpr_core.graph import aligned_positions
 
@@ -108,10 +109,13 @@ def plot_graph(path: Path, stamps: list[int], odometry: np.ndarray, optimized: n
         ax.plot(p[:, 0], p[:, 1], "-", color=colour, lw=1, label=name)
     node = {k: i for i, k in enumerate(ids)}
     optimized_xy = tracks["optimized"]
-    for loop in loops:
-        if loop.query_id in node and loop.match_id in node:
-            a, b = optimized_xy[node[loop.query_id]], optimized_xy[node[loop.match_id]]
-            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="tab:blue", lw=0.5, alpha=0.5)
+    ends = [(optimized_xy[node[loop.query_id]], optimized_xy[node[loop.match_id]]) for loop in loops
+            if loop.accepted and loop.query_id in node and loop.match_id in node]
+    for a, b in ends:  # a loop joins two poses of one place: a short edge, so its ends are marked too
+        ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="tab:blue", lw=0.8)
+    if ends:
+        xy = np.array([e for pair in ends for e in pair])
+        ax.plot(xy[:, 0], xy[:, 1], "o", color="tab:blue", ms=3, mfc="none", label="loop ends")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="best")
