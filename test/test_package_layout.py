@@ -51,6 +51,7 @@ def test_colcon_installs_the_executables_config_launch_and_ament_index_entry(col
                  "share/lpr_ros/config/fastdds_large_data.xml", "share/lpr_ros/config/lpr_ros.rviz",
                  "share/lpr_ros/config/train/fgf_net.yaml", "share/lpr_ros/package.xml",
                  "share/lpr_ros/config/scan_context.yaml", "share/lpr_ros/launch/loop_closure.launch.py",
+                 "share/lpr_ros/checkpoints/fgf_net.pt", "share/lpr_ros/checkpoints/fgf_net.pt.json",
                  "share/ament_index/resource_index/packages/lpr_ros"):
         assert (colcon_install / path).is_file(), f"{path} missing from the colcon install"
     assert os.access(colcon_install / "lib/lpr_ros/loop_closure_node", os.X_OK)
@@ -59,11 +60,13 @@ def test_colcon_installs_the_executables_config_launch_and_ament_index_entry(col
 def test_installed_lpr_runs_and_finds_its_config_through_the_ament_index(colcon_install, tmp_path):
     site = next((colcon_install / "lib").glob("python3*/site-packages"))
     env = {**os.environ, "PYTHONPATH": str(site), "AMENT_PREFIX_PATH": str(colcon_install)}
-    code = "import lpr_core.config as c; print(c.__file__); print(c.config_dir())"
+    code = ("import lpr_core.config as c, lpr_core.resources as r; print(c.__file__); print(c.config_dir()); "
+            "print(r.shipped_checkpoint('fgf_net'))")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True)
-    module_file, config = out.stdout.split()
+    module_file, config, checkpoint = out.stdout.split()
     assert module_file.startswith(str(site))  # the installed copy, not the source tree
     assert Path(config) == colcon_install / "share" / "lpr_ros" / "config"
+    assert Path(checkpoint) == colcon_install / "share" / "lpr_ros" / "checkpoints" / "fgf_net.pt"  # what checkpoint:="" loads
     help_text = subprocess.run([sys.executable, str(colcon_install / "lib/lpr_ros/lpr"), "--help"], cwd=tmp_path, env=env,
                                capture_output=True, text=True, check=True).stdout
     assert "replay" in help_text and "sim" in help_text
