@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 
 # Parameters of the live node only (queueing, diagnostics): `lpr replay` reads the same files and skips them.
 NODE_PARAMS: dict[str, Any] = {"queue_size": 5, "diagnostics_period_s": 1.0, "sync_wait_s": 0.2, "map_frame": "map",
+                               "markers_max_edges": 500,
                                "diagnostics.window_s": 10.0, "diagnostics.stale_timeout_s": 3.0,
                                "diagnostics.min_rate_hz": 5.0, "diagnostics.max_rate_hz": 25.0,
                                "diagnostics.rate_tolerance": 0.1}

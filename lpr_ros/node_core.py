@@ -69,7 +69,6 @@ from msg_adapters.odometry import odometry_to_pose
 from msg_adapters.pointcloud2 import pointcloud2_to_scan
 
 WARN_PERIOD_S = 5.0
-MARKER_EDGES = 500  # ~/markers shows the newest this many loop edges
 DETECTOR_STATUS = "loop closure detector"
 RATE_STATUS = "points topic status"
 PROBLEMS = ("malformed", "rejected", "dropped", "no_image")  # WARN when any happened within the window
@@ -149,7 +148,7 @@ class LoopClosureCore:
         self._saver: threading.Thread | None = None
         self._worker: threading.Thread | None = None
         self._running = False
-        self._loop_edges: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=MARKER_EDGES)
+        self._loop_edges: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.settings.markers_max_edges)
         self._publishers: list[Any] = []
         self._services: list[Any] = []
         self._subscriptions: list[Any] = []
@@ -325,6 +324,8 @@ class LoopClosureCore:
         if self.detector is not None:
             self.detector.reconfigure(checked.config)
         self.scans.resize(checked.settings.queue_size)
+        if checked.settings.markers_max_edges != self._loop_edges.maxlen:
+            self._loop_edges = deque(self._loop_edges, maxlen=checked.settings.markers_max_edges)
         self.window.window_s = checked.settings.window_s
         self.checked = checked
 

@@ -43,12 +43,14 @@ DIAGNOSTIC_PARAMS: dict[str, Any] = {
 }
 NODE_ONLY: dict[str, Any] = {**NODE_PARAMS, **DIAGNOSTIC_PARAMS}
 NODE_TYPES: dict[str, Any] = {"queue_size": int, "diagnostics_period_s": float, "sync_wait_s": float, "map_frame": str,
+                              "markers_max_edges": int,
                               **{name: float for name in DIAGNOSTIC_PARAMS}}
 NODE_DESCRIPTIONS = {
     "queue_size": "scans waiting for the worker; beyond it the oldest are dropped (counted in /diagnostics)",
     "diagnostics_period_s": "/diagnostics period",
     "sync_wait_s": "wait up to this long (wall time) for the odometry (and image) stamped after a scan",
     "map_frame": "frame of the stored poses, for ~/relocalization into an earlier session",
+    "markers_max_edges": "~/markers shows the newest this many loop edges (memory stays bounded)",
     "diagnostics.window_s": "/diagnostics counts problems and measures rates and latency over the last this many seconds",
     "diagnostics.stale_timeout_s": "/diagnostics is STALE when no scan arrived for this long",
     "diagnostics.min_rate_hz": "points frequency check: WARN below this rate (0: no lower bound)",
@@ -93,6 +95,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "num_threads": (1, 1024),
     "camera_slop_s": (0.0, 10.0),
     "queue_size": (1, 1000),
+    "markers_max_edges": (0, 1_000_000),
     "diagnostics_period_s": (0.01, 3600.0),
     "sync_wait_s": (0.0, 10.0),
     "diagnostics.window_s": (0.1, 3600.0),
@@ -264,6 +267,7 @@ class NodeSettings:
     diagnostics_period_s: float = 1.0
     sync_wait_s: float = 0.2
     map_frame: str = "map"
+    markers_max_edges: int = 500
     window_s: float = 10.0
     stale_timeout_s: float = 3.0
     min_rate_hz: float = 5.0
@@ -276,6 +280,7 @@ class NodeSettings:
             settings = cls(
                 queue_size=int(values["queue_size"]), diagnostics_period_s=float(values["diagnostics_period_s"]),
                 sync_wait_s=float(values["sync_wait_s"]), map_frame=str(values["map_frame"]),
+                markers_max_edges=int(values["markers_max_edges"]),
                 window_s=float(values["diagnostics.window_s"]), stale_timeout_s=float(values["diagnostics.stale_timeout_s"]),
                 min_rate_hz=float(values["diagnostics.min_rate_hz"]), max_rate_hz=float(values["diagnostics.max_rate_hz"]),
                 rate_tolerance=float(values["diagnostics.rate_tolerance"]))

@@ -337,27 +337,30 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
 
     markers: list[MarkerArray] = []
     client.node.create_subscription(MarkerArray, "/loop_closure_node/markers", markers.append, 10)
-    node = node_factory("-p", RELIABLE)
+    node = node_factory("-p", RELIABLE, "-p", "markers_max_edges:=1")
     assert client.wait_for_subscriber(), node.output()
     deadline = time.monotonic() + 30  # the odometry subscription is discovered on its own: the first pose must not be lost
     while client.odom_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
         time.sleep(0.05)
     kit = rclpy_kit()
-    for lap, stamp_s in enumerate((100.0, 200.0)):
+    for lap, stamp_s in enumerate((100.0, 200.0, 300.0)):
         pose = np.eye(4)
-        pose[:3, 3] = (4.0 * lap, 5.0, 0.0)  # odometry drifted 4 m between the laps (within odometry_slack_m)
+        pose[:3, 3] = ((0.0, 4.0, 2.0)[lap], 5.0, 0.0)  # odometry drifted 4 m between the laps (within odometry_slack_m)
         client.odom_pub.publish(pose_to_odometry(pose, kit, int(stamp_s * SECOND), frame_id="map"))
         time.sleep(0.2)
         client.points_pub.publish(cloud(kitti_scans[0], int(stamp_s * SECOND)))
         time.sleep(0.3)
     deadline = time.monotonic() + 20
-    while not markers and time.monotonic() < deadline:
+    while len(markers) < 2 and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert markers, node.output()
-    edge = markers[-1].markers[0]
+    assert len(markers) == 2, node.output()
+    edge = markers[0].markers[0]
     assert edge.header.frame_id == "map"
     assert (edge.header.stamp.sec, edge.header.stamp.nanosec) == (200, 0)  # the query scan's stamp, not wall time
     assert [(p.x, p.y) for p in edge.points] == [(4.0, 5.0), (0.0, 5.0)]  # query then match
+    newest = markers[1].markers[0]
+    assert (newest.header.stamp.sec, len(newest.points)) == (300, 2)  # markers_max_edges 1: only the newest edge
+    assert (newest.points[0].x, newest.points[0].y) == (2.0, 5.0)
 
 
 def stored_stamps(database: Path) -> list[int]:
