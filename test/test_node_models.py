@@ -56,7 +56,9 @@ def test_the_node_runs_a_learned_model_and_equals_replay(model, camera_drive, ro
                               capture_output=True, text=True, timeout=900)
     assert replayed.returncode == 0, replayed.stderr
     assert "140 scans" in replayed.stdout and "scans rejected: 0" in replayed.stdout, replayed.stdout
-    reliable = [f"qos_overrides./{t}.subscription.reliability:=reliable" for t in ("points", "odom", "image", "camera_info")]
+    topics = ("points", "odom", "image", "camera_info")  # equality, not transport: DDS may lose nothing, so reliable
+    reliable = [f"qos_overrides./{t}.subscription.{policy}" for t in topics  # and deep enough for a GIL-bound model
+                for policy in ("reliability:=reliable", "depth:=200")]
     node = NodeProcess(["--params-file", str(camera_drive / "params.yaml"), "-p", f"model:={model}",
                         *(a for s in settings for a in ("-p", s.replace("=", ":=", 1))),
                         *(a for r in reliable for a in ("-p", r)), "-p", "queue_size:=300"], tmp_path / "node.log")
@@ -66,7 +68,7 @@ def test_the_node_runs_a_learned_model_and_equals_replay(model, camera_drive, ro
         assert node.wait_for_output("listening on"), node.output()
         if model == "mmdf":
             assert "camera on /image" in node.output()
-        play_bag(client.node, camera_drive / "bag", rate=1.0)
+        play_bag(client.node, camera_drive / "bag", rate=0.5 if model == "mmdf" else 1.0)
         diag = client.wait_until(lambda d: d["scans_processed"] == "140", timeout=300)
         assert diag["scans_processed"] == "140" and diag["scans_without_image"] == "0", (diag, node.output())
         live_edges = client.wait_for_loops(len(read_candidates_csv(tmp_path / "replay.csv", accepted_only=True)))
