@@ -438,7 +438,7 @@ class LoopClosureCore:
     def _process(self, arrival: float, msg: PointCloud2) -> None:
         t0 = time.monotonic()
         if self.inputs.camera is not None:  # newer scans wait in the queue: keep their images, drop older ones
-            self.inputs.camera.hold_from(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+            self.inputs.camera.hold_from(stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec))
         if self.paused:
             self._count("paused")
             return

@@ -33,14 +33,9 @@ from lpr_core.errors import ConfigError
 from lpr_core.typed import coerce, field_types
 
 USE_SIM_TIME = "use_sim_time"
-# The node's own settings beyond lpr_core.config.NODE_PARAMS (diagnostic_updater's conventions; `lpr replay` skips them).
-DIAGNOSTIC_PARAMS: dict[str, Any] = {
-    "diagnostics.window_s": 10.0,
-    "diagnostics.stale_timeout_s": 3.0,
-    "diagnostics.min_rate_hz": 5.0,
-    "diagnostics.max_rate_hz": 25.0,
-    "diagnostics.rate_tolerance": 0.1,
-}
+# The node's diagnostics settings (diagnostic_updater's conventions), part of lpr_core.config.NODE_PARAMS (`lpr replay`
+# skips them).
+DIAGNOSTIC_PARAMS: dict[str, Any] = {name: value for name, value in NODE_PARAMS.items() if name.startswith("diagnostics.")}
 NODE_ONLY: dict[str, Any] = {**NODE_PARAMS, **DIAGNOSTIC_PARAMS}
 NODE_TYPES: dict[str, Any] = {"queue_size": int, "diagnostics_period_s": float, "sync_wait_s": float, "map_frame": str,
                               "markers_max_edges": int,

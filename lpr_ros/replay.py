@@ -147,9 +147,11 @@ def paired_scans(bag: str | Path, config: DetectorConfig, needs_camera: bool, to
                 except Exception as exc:  # CDR that does not deserialise as PointCloud2
                     summary.malformed[f"undecodable CDR ({type(exc).__name__}: {exc})"] += 1
             newest = pending[-1].stamp_ns if pending else 0
-            while pending and (inputs.ready(pending[0]) or newest - pending[0].stamp_ns > wait_ns):
+            while pending:
                 if not inputs.ready(pending[0]):
-                    inputs.odometry_absent()
+                    if newest - pending[0].stamp_ns <= wait_ns:
+                        break  # its odometry (or image) may still come
+                    inputs.odometry_absent()  # waited sync_wait_s of message time
                 yield paired(pending.popleft())
         while pending:
             yield paired(pending.popleft())

@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, given, settings
 
 from lpr_core.errors import MessageFormatError
 from lpr_core.scan import Scan
-from lpr_ros.benchmarks.soak import check_scan, pointcloud2_messages
+from lpr_ros.benchmarks.soak import check_scan, generated_clouds, pointcloud2_messages
 from lpr_ros.messages import rclpy_kit
 from msg_adapters.kit import rosbags_kit
 from msg_adapters.pointcloud2 import pointcloud2_to_scan, scan_to_pointcloud2
@@ -101,14 +101,7 @@ def test_nan_and_huge_ring_and_time_values_decode_without_warnings() -> None:
 def test_a_running_node_takes_generated_clouds_without_an_error(ros_domain, tmp_path) -> None:
     from lpr_ros.live import NodeProcess, RosClient
 
-    generated: list[Any] = []
-
-    @settings(FUZZ, max_examples=300, phases=[Phase.generate])
-    @given(pointcloud2_messages(rclpy_kit(), bounded=True))
-    def collect(msg: Any) -> None:
-        generated.append(msg)
-
-    collect()
+    generated = generated_clouds(rclpy_kit(), 300)
     node = NodeProcess(["-p", "qos_overrides./points.subscription.reliability:=reliable",
                         "-p", "qos_overrides./points.subscription.depth:=1000", "-p", "queue_size:=1000",
                         "-p", "diagnostics.window_s:=600.0", "-p", "verification:=none"], tmp_path / "node.log")

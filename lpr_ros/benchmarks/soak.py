@@ -102,6 +102,22 @@ def pointcloud2_messages(kit: Any, bounded: bool) -> Any:
     return message()
 
 
+def generated_clouds(kit: Any, count: int, bounded: bool = True) -> list[Any]:
+    """`count` messages of pointcloud2_messages (generation only: no shrinking, no example database)."""
+    from hypothesis import HealthCheck, Phase, given, settings
+
+    generated: list[Any] = []
+
+    @settings(max_examples=count, deadline=None, database=None, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck))
+    @given(pointcloud2_messages(kit, bounded))
+    def collect(msg: Any) -> None:
+        generated.append(msg)
+
+    collect()
+    return generated
+
+
 def check_scan(scan: Scan) -> str | None:
     """What is wrong with a decoded Scan (None: nothing): finite float32 N x 3 points, per-point arrays alike."""
     n = len(scan.points)
@@ -121,20 +137,10 @@ def decoder_memory(count: int = 500, repeats: int = 20) -> tuple[float, float]:
     own bookkeeping grows with the examples it generates, so the generating run's RSS says little)."""
     import gc
 
-    from hypothesis import HealthCheck, Phase, given, settings
-
     from msg_adapters.kit import rosbags_kit
     from msg_adapters.pointcloud2 import pointcloud2_to_scan
 
-    batch: list[Any] = []
-
-    @settings(max_examples=count, deadline=None, database=None, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
-    @given(pointcloud2_messages(rosbags_kit(), bounded=False))
-    def collect(msg: Any) -> None:
-        batch.append(msg)
-
-    collect()
+    batch = generated_clouds(rosbags_kit(), count, bounded=False)
     gc.collect()
     before = rss_mb()
     for _ in range(repeats):
@@ -194,7 +200,6 @@ def fuzz_adapter(messages: int, bounded: bool = False, kit: Any = None) -> FuzzR
 
 def fuzz_live(count: int, log_dir: Path) -> dict[str, Any]:
     """`count` generated rclpy clouds through a running node, then one good scan: its counts and RSS."""
-    from hypothesis import HealthCheck, Phase, given, settings
 
     from lpr_core.sim import SimConfig, simulate_drive
     from lpr_ros.live import NodeProcess, RosClient
@@ -202,15 +207,7 @@ def fuzz_live(count: int, log_dir: Path) -> dict[str, Any]:
     from msg_adapters.pointcloud2 import scan_to_pointcloud2
 
     kit = rclpy_kit()
-    generated: list[Any] = []
-
-    @settings(max_examples=count, deadline=None, database=None, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
-    @given(pointcloud2_messages(kit, bounded=True))
-    def collect(msg: Any) -> None:
-        generated.append(msg)
-
-    collect()
+    generated = generated_clouds(kit, count)
     node = NodeProcess(["-p", "qos_overrides./points.subscription.reliability:=reliable",
                         "-p", "qos_overrides./points.subscription.depth:=1000", "-p", "queue_size:=1000",
                         "-p", "diagnostics.window_s:=3600.0", "-p", "verification:=none"], log_dir / "fuzz-node.log")
