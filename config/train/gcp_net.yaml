@@ -11,8 +11,8 @@ negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 1
 epochs: 20
-steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
-lr: 0.001                         # [C] the paper's 5e-6 suits its 20-epoch Oxford schedule, not a 60-minute CPU budget
+steps_per_epoch: 40                # a validation every 40 steps: the checkpoint is the best validated epoch
+lr: 0.0003                        # [C] the paper's 5e-6 suits its 20-epoch Oxford schedule, not a 60-minute CPU budget; 1e-3 (45 min) lost to the untrained net on real scans
 weight_decay: 0.0001
 time_budget_min: 60
 validation_window_s: 10.0

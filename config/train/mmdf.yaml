@@ -11,7 +11,7 @@ negative_m: 20.0
 batch_size: 8                     # [P] batch 8
 pairs_per_anchor: 1
 epochs: 20
-steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
+steps_per_epoch: 40                # a validation every 40 steps: the checkpoint is the best validated epoch
 lr: 0.0005                        # [C] the paper's SGD 5e-6 for 100 epochs does not fit a 60-minute CPU budget
 weight_decay: 0.0001
 time_budget_min: 60

@@ -2,8 +2,10 @@
 
     result = train(TrainConfig(...), out_dir)     # OUT/<model>.pt (+ .json sidecar), OUT/state.pt, OUT/log.csv, OUT/curves.png
 
-Every epoch ends with a checkpoint and a validation on the held-out sequences (loop-closure recall@1, F1max and
-the threshold reaching it, which becomes the checkpoint's calibrated `distance_threshold`). A run that is stopped
+Every epoch ends with a validation on the held-out sequences (loop-closure recall@1, F1max and the threshold
+reaching it, which becomes the checkpoint's calibrated `distance_threshold`); the untrained network is validated
+first (epoch 0 of the log). OUT/<model>.pt is the best validated epoch so far (by recall@1 + F1max), not the last:
+the loss keeps falling after a model stops generalising. OUT/state.pt is the last epoch, to resume. A run that is stopped
 (Ctrl-C, the time budget, a crash) resumes from OUT/state.pt at its next start with the same command. Inputs go
 through the model's own prepare() and to_tensors(), exactly as at inference; prepared samples are cached on disk.
 """
@@ -45,7 +47,8 @@ class TrainResult:
     epochs_done: int
     steps: int
     wall_s: float
-    validation: dict[str, float] = field(default_factory=dict)
+    validation: dict[str, float] = field(default_factory=dict)  # of the checkpoint: the best validated epoch
+    best_epoch: int = 0  # 0: no epoch finished yet
 
 
 def build_model(config: TrainConfig, params_file: str | None = None) -> TorchDescriptorModel:
@@ -123,7 +126,13 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         print(f"resuming {config.model} from {state_path}: epoch {epoch}, step {step}", file=sys.stderr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(config.epochs, 1), last_epoch=epoch - 1) \
         if epoch else torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(config.epochs, 1))
-    validation: dict[str, float] = _last_validation(out)
+    if not state_path.is_file() and not _logged_epochs(out):
+        untrained = validate(model, cache, val_seqs, config)
+        _append_log(out / "log.csv", {"epoch": 0, "step": 0, "seconds": 0.0, **untrained})
+        print(f"untrained: validation recall@1 {untrained['val_recall_at_1']:.3f}, F1max {untrained['val_f1_max']:.3f}",
+              file=sys.stderr)
+    started = time.monotonic()
+    best_epoch, validation = _best_validation(out)
     first_step = step
     budget_s = config.time_budget_min * 60
     while epoch < config.epochs:
@@ -161,20 +170,23 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
             break
         scheduler.step()
         epoch += 1
-        validation = validate(model, cache, val_seqs, config)
+        figures = validate(model, cache, val_seqs, config)
         elapsed = elapsed_before + time.monotonic() - started
         row = {"epoch": epoch, "step": step, "seconds": round(elapsed, 1),
                "train_loss": float(np.mean(losses)) if losses else float("nan"),
-               **{k: float(np.nanmean(v)) if v else float("nan") for k, v in stats.items()}, **validation}
+               **{k: float(np.nanmean(v)) if v else float("nan") for k, v in stats.items()}, **figures}
         _append_log(out / "log.csv", row)
-        _save_checkpoint(model, out, config, command, epoch, step, elapsed, validation)
+        if best_epoch == 0 or _score(figures) > _score(validation):
+            best_epoch, validation = epoch, figures
+            _save_checkpoint(model, out, config, command, epoch, step, elapsed, validation, _untrained_validation(out))
         with atomic_write(state_path) as f:
             torch.save({"network": model.network.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch, "step": step,
                         "elapsed_s": elapsed}, f)
         _plot(out / "log.csv", out / "curves.png")
-        print(f"epoch {epoch}: loss {row['train_loss']:.4f}, validation recall@1 {validation['val_recall_at_1']:.3f}, "
-              f"F1max {validation['val_f1_max']:.3f}", file=sys.stderr)
-    return TrainResult(out / f"{config.model}.pt", epoch, step, elapsed_before + time.monotonic() - started, validation)
+        print(f"epoch {epoch}: loss {row['train_loss']:.4f}, validation recall@1 {figures['val_recall_at_1']:.3f}, "
+              f"F1max {figures['val_f1_max']:.3f} (best: epoch {best_epoch})", file=sys.stderr)
+    return TrainResult(out / f"{config.model}.pt", epoch, step, elapsed_before + time.monotonic() - started, validation,
+                       best_epoch)
 
 
 def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress: bool) -> None:
@@ -214,13 +226,14 @@ def _step(model: TorchDescriptorModel, optimiser: torch.optim.Optimizer, prepare
 
 
 def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig, command: str, epoch: int, step: int,
-                     elapsed_s: float, validation: dict[str, float]) -> None:
+                     elapsed_s: float, validation: dict[str, float], untrained: dict[str, float]) -> None:
     info: dict[str, Any] = {
         "training": {"command": command, "commit": _commit(), "data": list(config.data),
                      "validation_data": list(config.validation), "epochs": epoch, "steps": step, "seed": config.seed,
                      "wall_time_s": round(elapsed_s, 1),
                      "config": _jsonable(asdict(config))},
         "metrics": validation,
+        "untrained_metrics": untrained,
     }
     threshold = validation.get("val_threshold", float("nan"))
     if np.isfinite(threshold) and threshold > 0:
@@ -249,12 +262,34 @@ def _append_log(path: Path, row: dict[str, float]) -> None:
     atomic_write_text(path, text)
 
 
-def _last_validation(out: Path) -> dict[str, float]:
+VALIDATION_FIELDS = ("val_recall_at_1", "val_f1_max", "val_threshold")
+
+
+def _score(figures: dict[str, float]) -> float:
+    """What picks the checkpoint among epochs: validation recall@1 + F1max (NaN: never best)."""
+    value = figures.get("val_recall_at_1", float("nan")) + figures.get("val_f1_max", float("nan"))
+    return value if np.isfinite(value) else -np.inf
+
+
+def _logged_epochs(out: Path) -> dict[int, dict[str, float]]:
     path = out / "log.csv"
     if not path.is_file():
         return {}
-    rows = list(csv.DictReader(path.open()))
-    return {k: float(rows[-1][k]) for k in ("val_recall_at_1", "val_f1_max", "val_threshold")} if rows else {}
+    return {int(r["epoch"]): {k: float(r[k]) if r.get(k) not in (None, "") else float("nan") for k in VALIDATION_FIELDS}
+            for r in csv.DictReader(path.open())}
+
+
+def _untrained_validation(out: Path) -> dict[str, float]:
+    return _logged_epochs(out).get(0, {})
+
+
+def _best_validation(out: Path) -> tuple[int, dict[str, float]]:
+    """The best trained epoch of the log so far (a resumed run keeps its checkpoint unless it does better)."""
+    trained = {e: v for e, v in _logged_epochs(out).items() if e > 0}
+    if not trained:
+        return 0, {}
+    best = max(trained, key=lambda e: (_score(trained[e]), -e))
+    return best, trained[best]
 
 
 def _plot(log: Path, png: Path) -> None:
@@ -266,11 +301,12 @@ def _plot(log: Path, png: Path) -> None:
     rows = list(csv.DictReader(log.open()))
     epochs = [int(r["epoch"]) for r in rows]
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), dpi=100)
-    left.plot(epochs, [float(r["train_loss"]) for r in rows], "o-")
+    value = lambda r, k: float(r[k]) if r.get(k) else float("nan")  # noqa: E731  (epoch 0, untrained, has no loss)
+    left.plot(epochs, [value(r, "train_loss") for r in rows], "o-")
     left.set_xlabel("epoch")
     left.set_ylabel("training loss")
     for key in ("val_recall_at_1", "val_f1_max"):
-        right.plot(epochs, [float(r[key]) for r in rows], "o-", label=key)
+        right.plot(epochs, [value(r, key) for r in rows], "o-", label=key)
     right.set_xlabel("epoch")
     right.set_ylim(0, 1)
     right.legend()

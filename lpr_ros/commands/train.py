@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", help="the node's params file for the model (default: config/<model>.yaml)")
     parser.add_argument("--epochs", type=int, help="epochs (default: the config's)")
     parser.add_argument("--time-budget-min", type=float, help="stop after this many minutes (default: the config's)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: the config's)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--out", required=True, help="output directory (resumes when it holds state.pt)")
     parser.add_argument("--no-progress", action="store_true")
@@ -45,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         overrides["epochs"] = args.epochs
     if args.time_budget_min:
         overrides["time_budget_min"] = args.time_budget_min
+    if args.threads:
+        overrides["num_threads"] = args.threads
     config = load_train_config(args.model, args.config, overrides)
     if args.poses != "gt":
         from lpr_core.datasets.bag import set_default_poses
@@ -55,5 +58,5 @@ def run(args: argparse.Namespace) -> int:
                    progress=not args.no_progress)
     figures = ", ".join(f"{k} {v:.3f}" for k, v in result.validation.items())
     print(f"trained {args.model}: {result.epochs_done} epochs, {result.steps} steps in {result.wall_s / 60:.1f} min; "
-          f"validation {figures or '(none)'}; checkpoint {result.checkpoint}")
+          f"checkpoint {result.checkpoint} (epoch {result.best_epoch}, the best validated: {figures or 'none'})")
     return 0
