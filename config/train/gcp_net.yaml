@@ -3,7 +3,7 @@
 # randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
 model: gcp_net
 data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
-validation: ["sim:900:hdl64"]     # held out: another world, never trained on
+validation: ["sim:901:hdl64"]     # held out: another world, never trained on (lpr eval reports on sim:900)
 sim: {scans: 500, camera: false, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
 positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...

@@ -3,7 +3,7 @@
 # costs about 2.5x the ray casting of a scan, so fewer scans per drive than the LiDAR-only models.
 model: mmdf
 data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
-validation: ["sim:900:hdl64"]     # held out: another world, never trained on
+validation: ["sim:901:hdl64"]     # held out: another world, never trained on (lpr eval reports on sim:900)
 sim: {scans: 300, camera: true, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
 positive_m: 4.0                   # loop-closure protocol (the paper: 5 m / 50 m on KITTI)
