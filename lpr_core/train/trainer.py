@@ -174,7 +174,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         elapsed = elapsed_before + time.monotonic() - started
         row = {"epoch": epoch, "step": step, "seconds": round(elapsed, 1),
                "train_loss": float(np.mean(losses)) if losses else float("nan"),
-               **{k: float(np.nanmean(v)) if v else float("nan") for k, v in stats.items()}, **figures}
+               **{k: _finite_mean(v) for k, v in stats.items()}, **figures}
         _append_log(out / "log.csv", row)
         if best_epoch == 0 or _score(figures) > _score(validation):
             best_epoch, validation = epoch, figures
@@ -241,6 +241,11 @@ def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig
     model.network.eval()
     model.save_checkpoint(out / f"{config.model}.pt", info)
     model.network.train()
+
+
+def _finite_mean(values: list[float]) -> float:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
 
 
 def _commit() -> str:

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
                         exclusion_window_s=args.exclusion_window_s, retrieval_m=args.retrieval_m,
                         retrieval_exclude_s=args.retrieval_exclude_s, timing_scans=args.timing_scans,
                         map_closures=not args.no_map_closures, map_closures_map_m=args.map_closures_map_m)
-    command = "lpr " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["eval"] else ""
+    command = "lpr " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:]))
     results = evaluate(config, progress=not args.no_progress, command=command)
     written = write_report(results, args.out)
     table = [line for line in written[0].read_text().splitlines() if line.startswith("|")]

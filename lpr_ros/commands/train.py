@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         from lpr_core.datasets.bag import set_default_poses
 
         set_default_poses(args.poses)
-    command = "lpr " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = "lpr " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:]))
     result = train(config, args.out, params_file=args.params, device=args.device, command=command,
                    progress=not args.no_progress)
     figures = ", ".join(f"{k} {v:.3f}" for k, v in result.validation.items())

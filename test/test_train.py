@@ -1,0 +1,93 @@
+"""`lpr train` end to end on tiny simulated data: the untrained network is validated first, the checkpoint is the
+best validated epoch (not the last), its sidecar carries what the issue asks for, the node's model loads it, and
+a second run of the same command resumes instead of starting over. A few steps, not a real training."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from lpr_core.config import load_detector_config
+from lpr_core.models import load_model
+from lpr_core.scan import Scan
+from lpr_ros.cli import main
+
+TINY = {
+    "model": "gcp_net",
+    "data": ["sim:5:vlp16"],
+    "validation": ["sim:0:vlp16:loop"],  # a loop that closes within its 60 scans: validation has revisits
+    "sim": {"scans": 24, "camera": False, "randomize": True},
+    "validation_sim": {"scans": 60, "spacing": 3.0},
+    "validation_window_s": 1.0,
+    "positive_m": 4.0,
+    "negative_m": 20.0,
+    "batch_size": 4,
+    "epochs": 2,
+    "steps_per_epoch": 2,
+    "loss": {"name": "lazy_quadruplet", "margin": 0.5, "second_margin": 0.2},
+}
+
+
+def _log(out: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader((out / "log.csv").open()))
+
+
+def _score(row: dict[str, str]) -> float:
+    return float(row["val_recall_at_1"]) + float(row["val_f1_max"])
+
+
+@pytest.fixture()
+def tiny_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setenv("LPR_CACHE_DIR", str(tmp_path / "cache"))  # the prepared-sample cache of this test only
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(TINY))
+    return path
+
+
+def test_train_validates_the_untrained_net_keeps_the_best_epoch_and_resumes(tiny_config: Path, tmp_path: Path,
+                                                                            capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    argv = ["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress", "--threads", "1"]
+    assert main(argv) == 0
+    rows = _log(out)
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
+    assert rows[0]["step"] == "0" and rows[0]["train_loss"] == ""  # epoch 0: the untrained network, before any step
+    assert all(np.isfinite(_score(r)) for r in rows)  # the validation loop has revisits to score
+    best = max((1, 2), key=lambda e: (_score(rows[e]), -e))
+
+    sidecar = json.loads((out / "gcp_net.pt.json").read_text())
+    assert sidecar["training"]["epochs"] == best and sidecar["training"]["steps"] == 2 * best
+    assert sidecar["metrics"]["val_f1_max"] == pytest.approx(float(rows[best]["val_f1_max"]))
+    assert sidecar["untrained_metrics"]["val_recall_at_1"] == pytest.approx(float(rows[0]["val_recall_at_1"]))
+    assert sidecar["training"]["command"].startswith("lpr train --model gcp_net --config ")
+    assert sidecar["training"]["data"] == ["sim:5:vlp16"] and sidecar["training"]["seed"] == 0
+    assert sidecar["training"]["wall_time_s"] > 0
+    if np.isfinite(sidecar["metrics"]["val_threshold"]) and sidecar["metrics"]["val_threshold"] > 0:
+        assert sidecar["distance_threshold"] == pytest.approx(sidecar["metrics"]["val_threshold"])
+    assert f"(epoch {best}, the best validated" in capsys.readouterr().out
+    assert (out / "curves.png").stat().st_size > 1000
+
+    # the node's model takes the checkpoint: its calibrated threshold, its weights, descriptors of a real shape
+    detector = load_detector_config(None, "gcp_net", {"checkpoint": str(out / "gcp_net.pt")})
+    model = load_model(detector, warn=lambda text: None)
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-30, 30, (5000, 3)).astype(np.float32)
+    points[:, 2] = rng.uniform(-1.5, 3.0, 5000)
+    descriptor = model.describe([model.prepare(Scan(points=points, stamp_ns=0))])
+    assert descriptor.shape[0] == 1 and np.isfinite(descriptor).all()
+    if "distance_threshold" in sidecar:
+        assert model.calibrated_threshold == pytest.approx(sidecar["distance_threshold"])
+
+    # the same command with one more epoch resumes from state.pt: epochs 1-2 are not redone
+    assert main([*argv, "--epochs", "3"]) == 0
+    rows = _log(out)
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3] and rows[3]["step"] == "6"
+    assert "resuming gcp_net" in capsys.readouterr().err
+    sidecar = json.loads((out / "gcp_net.pt.json").read_text())
+    best = max((1, 2, 3), key=lambda e: (_score(rows[e]), -e))
+    assert sidecar["training"]["epochs"] == best
