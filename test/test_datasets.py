@@ -200,3 +200,33 @@ def test_bag_kiss_icp_pseudo_labels_track_ground_truth_and_carry_the_gap_hint(dr
     assert len(cached) == 1
     again, = open_dataset(str(path), options={"bag": {"kiss_icp": {"max_num_threads": 2}}})  # from the cache
     np.testing.assert_array_equal(again.poses, seq.poses)
+
+
+# --- the prepared cache's keys -----------------------------------------------------------------------------------------
+def test_the_prepared_cache_keeps_drives_of_one_name_with_other_options_apart(tmp_path: Path) -> None:
+    from lpr_core.config import load_detector_config
+    from lpr_core.datasets.cache import PreparedCache
+    from lpr_core.models import load_model
+
+    model = load_model(load_detector_config(None, "scan_context"), warn=lambda text: None)
+    cache = PreparedCache(tmp_path, model)
+    near, far = (open_dataset("sim:3:vlp16", options={"sim": {"scans": 3, "spacing": s, "camera": False}})[0]
+                 for s in (0.5, 4.0))
+    assert near.name == far.name  # the tables' name is the same drive ...
+    assert cache.path(near, 2) != cache.path(far, 2)  # ... but 1 m and 8 m along it are other scans
+    a, b = cache.get(near, 2), cache.get(far, 2)
+    assert len(list(tmp_path.rglob("*.npz"))) == 2
+    assert a.points.shape != b.points.shape or not np.allclose(a.points, b.points)
+    again = open_dataset("sim:3:vlp16", options={"sim": {"scans": 3, "spacing": 0.5, "camera": False}})[0]
+    assert cache.path(again, 2) == cache.path(near, 2)  # the same options find the same files
+
+    # npz sequences are named by their file's stem: two folders' sequence.npz must not share cache files
+    rng = np.random.default_rng(0)
+    for folder in ("one", "two"):
+        (tmp_path / folder).mkdir()
+        np.savez(tmp_path / folder / "sequence.npz", poses=np.eye(4)[None], stamps=np.zeros(1), sensor="test",
+                 xyz_000000=rng.uniform(-20, 20, (2000, 3)).astype(np.float16),
+                 intensity_000000=np.ones(2000, np.float32))
+    one, two = (open_dataset(str(tmp_path / f / "sequence.npz"))[0] for f in ("one", "two"))
+    assert one.name == two.name and cache.path(one, 0) != cache.path(two, 0)
+    assert not np.allclose(cache.get(one, 0).points[:10], cache.get(two, 0).points[:10])

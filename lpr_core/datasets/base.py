@@ -52,6 +52,12 @@ class PlaceSequence(ABC):
     def scan(self, i: int) -> Scan:
         """Scan i, in the sensor frame, with stamp_ns = stamps_ns[i] (and its camera frame where there is one)."""
 
+    @property
+    def cache_key(self) -> str:
+        """Where the prepared-sample cache files these scans: unique to what decides them (the name, unless a
+        source's name leaves something out, as a simulated drive's options)."""
+        return self.name
+
     def describe(self) -> str:
         length = float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum()) if len(self) > 1 else 0.0
         return f"{self.name}: {len(self)} scans, {length:.0f} m"

@@ -40,7 +40,7 @@ class PreparedCache:
         self.root = Path(root) / model.preprocessing.digest()
 
     def path(self, sequence: PlaceSequence, index: int) -> Path:
-        return self.root / _slug(sequence.name) / f"{index:07d}.npz"
+        return self.root / _slug(sequence.cache_key) / f"{index:07d}.npz"
 
     def get(self, sequence: PlaceSequence, index: int) -> PreparedScan:
         path = self.path(sequence, index)

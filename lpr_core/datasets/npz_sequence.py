@@ -44,6 +44,11 @@ class NpzSequence(PlaceSequence):
         self.name = f"{path.stem}{'' if split is None else ':' + split}"
         self.group = f"npz:{path.resolve()}"
         self.path = path
+        self.split = split
+
+    @property
+    def cache_key(self) -> str:
+        return f"npz:{self.path.resolve()}{'' if self.split is None else ':' + self.split}"  # the stem alone may repeat
 
     def scan(self, i: int) -> Scan:
         k = int(self.keep[i])

@@ -10,7 +10,9 @@ asked for, once per process.
 
 from __future__ import annotations
 
-from dataclasses import fields
+import hashlib
+import json
+from dataclasses import asdict, fields
 from typing import Any
 
 import numpy as np
@@ -71,6 +73,13 @@ class SimSequence(PlaceSequence):
         self.stamps_ns = np.asarray(self.drive.stamps_ns, dtype=np.int64)
         self.poses = np.asarray(self.drive.gt_poses, dtype=np.float64)
         self.has_camera = bool(self.config.camera)
+
+    @property
+    def cache_key(self) -> str:
+        """The name plus a digest of every simulator option: a drive with other spacing, randomisation or noise has
+        other scans under the same name."""
+        options = json.dumps(asdict(self.config), sort_keys=True, default=str)
+        return f"{self.name}#{hashlib.sha256(options.encode()).hexdigest()[:12]}"
 
     def scan(self, i: int) -> Scan:
         return self.drive.frame(i).scan
