@@ -17,4 +17,4 @@ weight_decay: 0.0001
 time_budget_min: 60
 validation_window_s: 10.0
 loss: {name: hard_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] SOE-Net margin 0.5; second [C]
-augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
+augment: {rotation_deg: 30.0}     # [C] with full yaw (180) its positives stayed as far apart as its negatives (1.37 vs 1.46 after 80 steps) and validation recall@1 fell from 0.43 to 0.10-0.19 at lr 1e-4 and 3e-4
