@@ -125,3 +125,27 @@ def test_a_few_optimiser_steps_lower_a_triplet_loss(sim_scans):
             value.backward()
             optimiser.step()
         assert math.isfinite(first) and float(loss()) < first, name
+
+
+def test_lpr_models_json_lists_each_networks_shipped_checkpoint_and_the_node_loads_it(capsys, sim_scans):
+    """`checkpoint: ""` is the shipped, trained checkpoint: other weights than the untrained ones, its sidecar's
+    calibrated threshold, the command that made it and its validation figures beside the untrained network's."""
+    import json
+    from pathlib import Path
+
+    from lpr_ros.cli import main
+
+    assert main(["models", "--json"]) == 0
+    rows = {row["name"]: row for row in json.loads(capsys.readouterr().out)}
+    assert rows["scan_context"]["checkpoint"] is None  # training-free
+    for name in EXPECTED:
+        path = Path(rows[name]["checkpoint"])
+        assert path.is_file() and path.stat().st_size <= CHECKPOINT_LIMIT_BYTES, f"{name}: {path}"
+        sidecar = json.loads(Path(f"{path}.json").read_text())
+        assert sidecar["training"]["command"].startswith(f"lpr train --model {name} ")
+        assert all(spec.startswith("sim:") for spec in sidecar["training"]["data"])  # simulated data only (licences)
+        assert sidecar["training"]["steps"] > 0 and np.isfinite(sidecar["metrics"]["val_recall_at_1"])
+        shipped = load_model(load_detector_config(model=name), warn=lambda text: None)
+        assert shipped.calibrated_threshold == pytest.approx(sidecar["distance_threshold"])
+        scans = [shipped.prepare(s) for s in sim_scans[:1]]
+        assert not np.allclose(shipped.describe(scans), model_of(name).describe(scans), atol=1e-4), f"{name}: untrained"

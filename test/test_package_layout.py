@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+NETWORKS = ("fgf_net", "mmdf", "gcp_net", "mpoe_net", "ptnet_plt")  # each ships a checkpoint
 
 
 def tracked_files() -> list[str]:
@@ -51,7 +52,7 @@ def test_colcon_installs_the_executables_config_launch_and_ament_index_entry(col
                  "share/lpr_ros/config/fastdds_large_data.xml", "share/lpr_ros/config/lpr_ros.rviz",
                  "share/lpr_ros/config/train/fgf_net.yaml", "share/lpr_ros/package.xml",
                  "share/lpr_ros/config/scan_context.yaml", "share/lpr_ros/launch/loop_closure.launch.py",
-                 "share/lpr_ros/checkpoints/fgf_net.pt", "share/lpr_ros/checkpoints/fgf_net.pt.json",
+                 *(f"share/lpr_ros/checkpoints/{m}.pt{ext}" for m in NETWORKS for ext in ("", ".json")),
                  "share/ament_index/resource_index/packages/lpr_ros"):
         assert (colcon_install / path).is_file(), f"{path} missing from the colcon install"
     assert os.access(colcon_install / "lib/lpr_ros/loop_closure_node", os.X_OK)
