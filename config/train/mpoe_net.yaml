@@ -17,4 +17,4 @@ weight_decay: 0.0001
 time_budget_min: 60
 validation_window_s: 10.0
 loss: {name: lazy_quadruplet, margin: 0.5, second_margin: 0.2}   # [C] the paper's hardest-positive hardest-negative quadruplet (hard_quadruplet, margin 0.5) left positives as far apart as negatives (1.37 vs 1.46) and validation recall@1 at 0.09-0.19 (untrained 0.43) in three runs; PointNetVLAD's lazy quadruplet, as GCP-Net
-augment: {rotation_deg: 30.0}     # [C] with full yaw (180) its positives stayed as far apart as its negatives (1.37 vs 1.46 after 80 steps) and validation recall@1 fell from 0.43 to 0.10-0.19 at lr 1e-4 and 3e-4
+augment: {rotation_deg: 180.0}    # full yaw: reverse revisits (+-30 degrees did not help the paper's loss either)
