@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-NETWORKS = ("fgf_net", "mmdf", "gcp_net", "mpoe_net", "ptnet_plt")  # each ships a checkpoint
+NETWORKS = ("fgf_net", "mmdf", "gcp_net", "ptnet_plt")  # those with a shipped checkpoint (MPOE-Net: none yet)
 
 
 def tracked_files() -> list[str]:
