@@ -16,5 +16,5 @@ lr: 0.0001                        # [P] Adam 1e-4 (the paper halves it every 5 o
 weight_decay: 0.0001
 time_budget_min: 60
 validation_window_s: 10.0
-loss: {name: lazy_quadruplet, margin: 0.5, second_margin: 0.2}   # [C] the paper's hardest-positive hardest-negative quadruplet (hard_quadruplet, margin 0.5) left positives as far apart as negatives (1.37 vs 1.46) and validation recall@1 at 0.09-0.19 (untrained 0.43) in three runs; PointNetVLAD's lazy quadruplet, as GCP-Net
-augment: {rotation_deg: 180.0}    # full yaw: reverse revisits (+-30 degrees did not help the paper's loss either)
+loss: {name: hard_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] SOE-Net margin 0.5; second [C]. Four runs here (lr 3e-4 and 1e-4, yaw 180 and 30 degrees, this loss and the lazy quadruplet) all left positives as far apart as negatives (1.36-1.37 vs 1.46) and validation recall@1 at 0.09-0.19 (untrained 0.43): no checkpoint shipped
+augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
