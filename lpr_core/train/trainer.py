@@ -140,7 +140,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         batches = index.batches(config.batch_size, rng, config.pairs_per_anchor)
         if config.steps_per_epoch:
             batches = batches[: config.steps_per_epoch]
-        model.network.train()
+        _train_mode(model, config)
         bar = tqdm(batches, desc=f"{config.model} epoch {epoch + 1}/{config.epochs}", file=sys.stderr, disable=not progress,
                    dynamic_ncols=True, unit="step")
         losses: list[float] = []
@@ -240,7 +240,16 @@ def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig
         info["distance_threshold"] = threshold
     model.network.eval()
     model.save_checkpoint(out / f"{config.model}.pt", info)
+    _train_mode(model, config)
+
+
+def _train_mode(model: TorchDescriptorModel, config: TrainConfig) -> None:
+    """The network in training mode; with freeze_batchnorm, its BatchNorm layers stay in eval mode."""
     model.network.train()
+    if config.freeze_batchnorm:
+        for module in model.network.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
 
 
 def _finite_mean(values: list[float]) -> float:
