@@ -254,8 +254,10 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
     c = RosClient()
     try:
         assert c.wait_for_subscriber()
-        sent = publish_laps(c, kitti_scans, laps=1, start_ns=100 * SECOND)
-        c.wait_until(lambda d: d["database_size"] == str(sent), timeout=60)
+        # 5 Hz, not 10: this test is about the save, and a node slowed by a loaded machine drops its oldest queued scans
+        sent = publish_laps(c, kitti_scans, laps=1, start_ns=100 * SECOND, period_s=0.2)
+        diag = c.wait_until(lambda d: d["database_size"] == str(sent), timeout=60)
+        assert diag["database_size"] == str(sent), diag  # which scans went where, if one is missing
     finally:
         c.close()
     assert first.stop(stop_signal) == 0
