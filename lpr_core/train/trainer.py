@@ -113,7 +113,6 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     index = PlaceIndex(train_seqs, config.positive_m, config.negative_m, config.max_positive_gap_s, config.min_positive_gap_s)
     cache = PreparedCache(cache_root or default_cache_root(), model)
     _prepare_all(cache, train_seqs + val_seqs, progress)
-    started = time.monotonic()  # the time budget is for training: preparing samples is a one-time cost (cached)
 
     optimiser = torch.optim.AdamW(model.network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     state_path = out / "state.pt"
@@ -131,7 +130,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         _append_log(out / "log.csv", {"epoch": 0, "step": 0, "seconds": 0.0, **untrained})
         print(f"untrained: validation recall@1 {untrained['val_recall_at_1']:.3f}, F1max {untrained['val_f1_max']:.3f}",
               file=sys.stderr)
-    started = time.monotonic()
+    started = time.monotonic()  # the time budget is for training: preparing samples and validating are not in it
     best_epoch, validation = _best_validation(out)
     first_step = step
     budget_s = config.time_budget_min * 60
