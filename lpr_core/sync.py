@@ -50,6 +50,11 @@ class SensorInputs:
         if self.poses.latest_stamp_ns() is None:
             self.expects_odometry = False
 
+    def odometry_late(self, scan: Scan) -> bool:
+        """Odometry is flowing but none stamped at or after the end of this scan's sweep has arrived yet."""
+        latest = self.poses.latest_stamp_ns()
+        return latest is not None and latest < sweep_end_ns(scan)
+
     def add_odometry(self, stamp_ns: int, pose: np.ndarray, frame_id: str, child_frame_id: str) -> None:
         """An odometry pose of child_frame_id in frame_id."""
         self.poses.add(stamp_ns, pose)

@@ -73,7 +73,7 @@ DETECTOR_STATUS = "loop closure detector"
 RATE_STATUS = "points topic status"
 PROBLEMS = ("malformed", "rejected", "dropped", "no_image")  # WARN when any happened within the window
 TOTALS = ("received", "processed", "keyframes", "malformed", "rejected", "no_image", "paused", "loops",
-          "candidates_rejected", "relocalizations", "errors", "sessions")
+          "candidates_rejected", "relocalizations", "errors", "sessions", "odometry", "odometry_malformed", "odometry_late")
 
 
 def sensor_qos() -> dict[str, Any]:
@@ -342,8 +342,10 @@ class LoopClosureCore:
         try:
             stamp_ns, pose = odometry_to_pose(msg)
         except MessageFormatError as exc:
-            self.warn("odom", f"skipping odometry message: {exc}")
+            self._count("odometry_malformed")
+            self.warn("odometry_malformed", f"skipping odometry message: {exc}")
             return
+        self.counts["odometry"] += 1
         self.inputs.add_odometry(stamp_ns, pose, msg.header.frame_id, msg.child_frame_id)
 
     def _on_image(self, msg: Image) -> None:
@@ -452,6 +454,11 @@ class LoopClosureCore:
         while self._running and not self.inputs.ready(scan) and time.monotonic() < deadline:
             time.sleep(0.002)
         self.inputs.odometry_absent()
+        if self.inputs.odometry_late(scan):  # the end of a stream, or odometry lagging more than sync_wait_s
+            self._count("odometry_late")
+            self.warn("odometry_late", f"processing scan at {scan.stamp:.3f} s without odometry past the end of its "
+                      f"sweep after waiting sync_wait_s {self.settings.sync_wait_s:g} s (its pose comes from older "
+                      f"odometry; raise sync_wait_s if the odometry lags)")
         if self.inputs.camera is not None:
             scan.camera, why = self.inputs.camera_frame(scan.stamp_ns)
             if scan.camera is None:
@@ -588,6 +595,9 @@ class LoopClosureCore:
             "scans_rejected": c["rejected"],
             "scans_without_image": c["no_image"],
             "scans_paused": c["paused"],
+            "scans_odometry_late": c["odometry_late"],  # processed before odometry past their sweep arrived
+            "odometry_received": c["odometry"],
+            "odometry_malformed": c["odometry_malformed"],
             "errors": c["errors"],
             "keyframes": c["keyframes"],
             "loop_closures": c["loops"],

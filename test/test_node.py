@@ -331,7 +331,7 @@ def test_database_of_another_configuration_is_refused_not_overwritten(ros_domain
     assert contents() == before
 
 
-def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, kitti_scans):
+def test_markers_join_the_odometry_positions_of_each_loop_and_bad_odometry_is_counted(node_factory, client, kitti_scans):
     from visualization_msgs.msg import MarkerArray
 
     from lpr_ros.messages import rclpy_kit
@@ -345,6 +345,9 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
     while client.odom_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
         time.sleep(0.05)
     kit = rclpy_kit()
+    broken = pose_to_odometry(np.eye(4), kit, 50 * SECOND, frame_id="map")
+    broken.pose.pose.orientation.w = float("nan")  # a driver's uninitialised pose: skipped and counted
+    client.odom_pub.publish(broken)
     for lap, stamp_s in enumerate((100.0, 200.0, 300.0)):
         pose = np.eye(4)
         pose[:3, 3] = ((0.0, 4.0, 2.0)[lap], 5.0, 0.0)  # odometry drifted 4 m between the laps (within odometry_slack_m)
@@ -363,6 +366,8 @@ def test_markers_join_the_odometry_positions_of_each_loop(node_factory, client, 
     newest = markers[1].markers[0]
     assert (newest.header.stamp.sec, len(newest.points)) == (300, 2)  # markers_max_edges 1: only the newest edge
     assert (newest.points[0].x, newest.points[0].y) == (2.0, 5.0)
+    diag = client.wait_until(lambda d: d["odometry_received"] == "3" and d["odometry_malformed"] == "1", timeout=10)
+    assert diag["odometry_received"] == "3" and diag["odometry_malformed"] == "1", diag
 
 
 def stored_stamps(database: Path) -> list[int]:

@@ -66,15 +66,20 @@ def test_the_live_node_reports_what_replay_reports(drive_dir, ros_domain, tmp_pa
 
     replayed = lpr("replay", str(drive_dir / "bag"), "-p", WINDOW, "--out", str(tmp_path / "replay.csv"), "--no-progress")
     assert replayed.returncode == 0, replayed.stderr
-    node = NodeProcess(["-p", "exclusion_window_s:=10.0", "-p", "qos_overrides./points.subscription.reliability:=reliable",
-                        "-p", "qos_overrides./odom.subscription.reliability:=reliable",
-                        "-p", "queue_size:=300"], tmp_path / "node.log")  # equality, not speed: no scan is dropped
+    # equality, not speed: no scan or odometry is dropped (reliable, deep reader histories, a long queue), and a scan
+    # waits long enough for the odometry past its sweep that a loaded machine does not change its pose
+    lossless = [f"qos_overrides./{topic}.subscription.{policy}" for topic in ("points", "odom")
+                for policy in ("reliability:=reliable", "depth:=500")]
+    node = NodeProcess(["-p", "exclusion_window_s:=10.0", "-p", "queue_size:=300", "-p", "sync_wait_s:=1.0",
+                        *[arg for override in lossless for arg in ("-p", override)]], tmp_path / "node.log")
     client = RosClient()
     try:
         assert client.wait_for_subscriber(), node.output()
         play_bag(client.node, drive_dir / "bag", rate=2.0, topics=["/points", "/odom"])
         diag = client.wait_until(lambda d: d["scans_processed"] == "260", timeout=180)
         assert diag["scans_dropped_queue_full"] == "0", diag
+        # only the last scan has no odometry after its sweep, in the bag as here
+        assert diag["odometry_received"] == "260" and diag["scans_odometry_late"] == "1", diag
         time.sleep(0.5)
         edges = client.loop_edges()
         assert len(client.loop_rows()) == len(edges) and all(len(r) == 2 for r in client.loop_rows())
