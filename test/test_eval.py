@@ -185,3 +185,24 @@ def test_untrained_network_and_its_histogram_join_the_table(tmp_path: Path) -> N
     untrained = results.figure("fgf_net (untrained)", "oxford")
     assert untrained.ar1 is not None and len(untrained.recall_at_n) == 25 and untrained.ms_per_scan > 0
     assert results.figure("histogram (fgf_net input)", "oxford").ar1 is not None
+
+
+def test_revisits_driven_the_other_way_are_scored_on_their_own() -> None:
+    """Out along a street and back: the way back revisits every place facing the other way."""
+    from lpr_core.eval.metrics import loop_closure_pr
+
+    out = np.arange(0.0, 100.0, 2.0)
+    x = np.concatenate([out, out[::-1]])
+    positions = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+    yaw = np.concatenate([np.zeros_like(out), np.full_like(out, np.pi)])
+    stamps_ns = (np.arange(len(x)) * 1e9).astype(np.int64)
+    place = positions[:, :1] / 10.0  # a descriptor that knows the place whatever the heading
+    heading = np.concatenate([place, np.cos(yaw)[:, None] * 10.0], axis=1)  # ... and one that sees the heading first
+    found = loop_closure_pr(place, positions, stamps_ns, exclusion_window_s=5.0, yaw=yaw)
+    blind = loop_closure_pr(heading, positions, stamps_ns, exclusion_window_s=5.0, yaw=yaw)
+    assert found.reverse_revisits == blind.reverse_revisits > 30
+    assert found.reverse_recall_at_1 == 1.0 and found.recall_at_1 == 1.0
+    assert blind.reverse_recall_at_1 < 0.2  # its top-1 is an older scan of the way back, far from the query
+    assert loop_closure_pr(place, positions, stamps_ns, exclusion_window_s=5.0).reverse_recall_at_1 is None
+    same_way = loop_closure_pr(place, positions, stamps_ns, exclusion_window_s=5.0, yaw=np.zeros_like(x))
+    assert same_way.reverse_revisits == 0 and same_way.reverse_recall_at_1 is None

@@ -2,15 +2,17 @@
 # Simulated drives only (the shipped checkpoint must not be trained on KITTI/MulRan, CC BY-NC-SA): three sensors,
 # randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
 model: mpoe_net
-data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
+data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:104:os128", "sim:105:vlp16",
+       "sim:106:hdl64", "sim:107:os128", "sim:108:vlp16", "sim:109:hdl64", "sim:110:os128", "sim:111:vlp16"]
+                                  # twelve worlds of 300 scans: on four of 500, validation peaked after 40 steps
 validation: ["sim:901:hdl64"]     # held out: another world, never trained on (lpr eval reports on sim:900)
-sim: {scans: 500, camera: false, randomize: true}
+sim: {scans: 300, camera: false, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
 positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
 negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 1
-epochs: 20
+epochs: 40
 steps_per_epoch: 40                # a validation every 40 steps: the checkpoint is the best validated epoch
 lr: 0.0001                        # [P] Adam 1e-4 (the paper halves it every 5 of 30 epochs); at 3e-4 validation recall@1 fell from 0.43 (untrained) to 0.09 in two epochs
 weight_decay: 0.0001

@@ -68,18 +68,23 @@ class LoopClosureResult:
     threshold_at_f1_max: float
     revisits: int  # queries that have a true revisit (the recall's denominator)
     recall_at_1: float  # of those, how many have a true top-1 match (at any threshold)
+    reverse_revisits: int = 0  # revisits driven the other way (> 90 degrees from the nearest earlier visit); needs yaw
+    reverse_recall_at_1: float | None = None  # of those, how many have a true top-1 match (None: none, or no yaw)
 
 
 def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: np.ndarray, exclusion_window_s: float = 30.0,
-                    tp_m: float = 3.0, fp_m: float = 20.0, distance: np.ndarray | None = None) -> LoopClosureResult:
+                    tp_m: float = 3.0, fp_m: float = 20.0, distance: np.ndarray | None = None,
+                    yaw: np.ndarray | None = None, no_match: float = np.inf) -> LoopClosureResult:
     """PR curve and F1max of top-1 loop closure on one sequence (LoGG3D-Net protocol).
-    `distance` (N x N) replaces the L2 descriptor distance."""
+    `distance` (N x N) replaces the L2 descriptor distance. With `yaw` (rad, per scan), revisits whose nearest
+    earlier visit faced more than 90 degrees the other way are also scored on their own (reverse revisits); a top-1
+    at distance no_match or beyond (MapClosures' mark of a scan without a candidate) is no match there."""
     stamps_s = np.asarray(stamps_ns, np.float64) * 1e-9
     positions = np.asarray(positions, np.float64)
     d = pairwise_distances(descriptors, descriptors) if distance is None else np.asarray(distance, np.float64)
     n = len(stamps_s)
     best_d, best_j = np.full(n, np.inf), np.full(n, -1)
-    revisit = np.zeros(n, dtype=bool)
+    revisit, reverse = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
     tree = cKDTree(positions)
     for i in range(n):
         older = np.flatnonzero(stamps_s < stamps_s[i] - exclusion_window_s)
@@ -87,7 +92,12 @@ def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: n
             continue
         j = older[np.argmin(d[i, older])]
         best_d[i], best_j[i] = d[i, j], j
-        revisit[i] = any(stamps_s[k] < stamps_s[i] - exclusion_window_s for k in tree.query_ball_point(positions[i], tp_m))
+        visits = [k for k in tree.query_ball_point(positions[i], tp_m) if stamps_s[k] < stamps_s[i] - exclusion_window_s]
+        revisit[i] = bool(visits)
+        if visits and yaw is not None:
+            nearest = min(visits, key=lambda k: float(np.linalg.norm(positions[k] - positions[i])))
+            turned = np.angle(np.exp(1j * (yaw[i] - yaw[nearest])))
+            reverse[i] = abs(turned) > np.pi / 2
     has = best_j >= 0
     gap = np.full(n, np.inf)
     gap[has] = np.linalg.norm(positions[has] - positions[best_j[has]], axis=1)
@@ -104,4 +114,10 @@ def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: n
     best = int(np.argmax(f1)) if len(f1) else -1
     return LoopClosureResult(p, r, thresholds, float(f1[best]) if best >= 0 else 0.0,
                              float(thresholds[best]) if best >= 0 else float("nan"), int(revisit.sum()),
-                             float((true_match & revisit).sum() / max(int(revisit.sum()), 1)))
+                             float((true_match & revisit).sum() / max(int(revisit.sum()), 1)), int(reverse.sum()),
+                             float((true_match & reverse & (best_d < no_match)).sum() / reverse.sum()) if reverse.any() else None)
+
+
+def pose_yaw(poses: np.ndarray) -> np.ndarray:
+    """Heading (rad) of each 4x4 pose's x axis in the horizontal plane."""
+    return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])

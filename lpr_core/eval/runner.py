@@ -37,7 +37,7 @@ from lpr_core.datasets.base import PlaceSequence, open_dataset
 from lpr_core.datasets.cache import PreparedCache, default_cache_root
 from lpr_core.errors import ConfigError
 from lpr_core.eval.baselines import NO_MATCH_DISTANCE, RangeHeightHistogram, map_closures_sequence
-from lpr_core.eval.metrics import loop_closure_pr, pairwise_distances, retrieval_recall
+from lpr_core.eval.metrics import loop_closure_pr, pairwise_distances, pose_yaw, retrieval_recall
 from lpr_core.models.base import DescriptorModel
 
 GROUP_OFFSET_M = 1e7  # pooled retrieval: groups are moved this far apart so that no position matches across them
@@ -102,6 +102,7 @@ class Figures:
     dataset: str
     f1_max: float | None = None
     recall_at_1: float | None = None
+    reverse_recall_at_1: float | None = None  # R@1 of the revisits driven the other way (sequences that have them)
     threshold: float | None = None  # the descriptor distance reaching F1max (first sequence with revisits)
     ar1: float | None = None
     ar1_percent: float | None = None
@@ -254,10 +255,11 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
     """Fill the loop-closure figures: means over the sequences that have revisits. `unreported`: the distance that
     marks a scan without a candidate (MapClosures); PR points at or beyond it are dropped, so such scans count as
     never reported (R@1 = the recall of the last point left, as for descriptors at their largest threshold)."""
-    scores = []
+    scores, reverse = [], []
     for seq, d in zip(sequences, distances, strict=True):
         r = loop_closure_pr(np.zeros((len(seq), 1)), seq.positions, seq.stamps_ns, config.exclusion_window_s,
-                            config.tp_m, config.fp_m, distance=d)
+                            config.tp_m, config.fp_m, distance=d, yaw=pose_yaw(seq.poses),
+                            no_match=np.inf if unreported is None else unreported)
         precision, recall, thresholds = r.precision, r.recall, r.thresholds
         f1_max, recall_at_1, threshold = r.f1_max, r.recall_at_1, r.threshold_at_f1_max
         if unreported is not None:
@@ -269,7 +271,10 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
             threshold = float(thresholds[best]) if best >= 0 else float("nan")
             recall_at_1 = float(recall[-1]) if len(recall) else 0.0
         figures.per_sequence[seq.name] = {"revisits": r.revisits, "f1_max": f1_max, "recall_at_1": recall_at_1,
-                                          "threshold": threshold}
+                                          "threshold": threshold, "reverse_revisits": r.reverse_revisits,
+                                          "reverse_recall_at_1": r.reverse_recall_at_1}
+        if r.reverse_recall_at_1 is not None:
+            reverse.append(r.reverse_recall_at_1)
         if r.revisits:
             scores.append((f1_max, recall_at_1, threshold))
             figures.pr_curves[seq.name] = {"precision": precision.tolist(), "recall": recall.tolist()}
@@ -277,6 +282,8 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
         figures.f1_max = float(np.mean([s[0] for s in scores]))
         figures.recall_at_1 = float(np.mean([s[1] for s in scores]))
         figures.threshold = float(scores[0][2])
+    if reverse:
+        figures.reverse_recall_at_1 = float(np.mean(reverse))
 
 
 def retrieval(figures: Figures, dataset: Dataset, block: Any, config: EvalConfig) -> None:
