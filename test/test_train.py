@@ -41,9 +41,14 @@ def _score(row: dict[str, str]) -> float:
     return float(row["val_recall_at_1"]) + float(row["val_f1_max"])
 
 
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cache")  # the prepared-sample cache of these tests only
+
+
 @pytest.fixture()
-def tiny_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    monkeypatch.setenv("LPR_CACHE_DIR", str(tmp_path / "cache"))  # the prepared-sample cache of this test only
+def tiny_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, cache_dir: Path) -> Path:
+    monkeypatch.setenv("LPR_CACHE_DIR", str(cache_dir))
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(TINY))
     return path
@@ -91,3 +96,18 @@ def test_train_validates_the_untrained_net_keeps_the_best_epoch_and_resumes(tiny
     sidecar = json.loads((out / "gcp_net.pt.json").read_text())
     best = max((1, 2, 3), key=lambda e: (_score(rows[e]), -e))
     assert sidecar["training"]["epochs"] == best
+
+
+def test_train_stops_when_validation_has_not_improved_for_patience_epochs(tiny_config: Path, tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture) -> None:
+    # lr 0 and frozen BatchNorm: the weights never change, so no epoch after the first validates better
+    frozen = {**TINY, "lr": 0.0, "freeze_batchnorm": True, "epochs": 6, "steps_per_epoch": 1, "patience": 2}
+    tiny_config.write_text(yaml.safe_dump(frozen))
+    out = tmp_path / "run"
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
+                 "--threads", "1"]) == 0
+    rows = _log(out)
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]  # epochs 2 and 3 did not beat epoch 1: no epoch 4
+    assert len({_score(r) for r in rows}) == 1  # the untrained network's figures, every time
+    assert "(patience 2): stopping" in capsys.readouterr().err
+    assert json.loads((out / "gcp_net.pt.json").read_text())["training"]["epochs"] == 1

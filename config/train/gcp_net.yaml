@@ -15,6 +15,7 @@ steps_per_epoch: 40                # a validation every 40 steps: the checkpoint
 lr: 0.0003                        # [C] the paper's 5e-6 suits its 20-epoch Oxford schedule, not a 60-minute CPU budget; 1e-3 (45 min) lost to the untrained net on real scans
 weight_decay: 0.0001
 time_budget_min: 60
+patience: 2                       # stop two validated epochs after the best (the shipped run was stopped by hand so)
 validation_window_s: 10.0
 loss: {name: lazy_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] alpha 0.5, beta 0.2
 augment: {rotation_deg: 180.0}    # full yaw: reverse revisits

@@ -15,6 +15,7 @@ steps_per_epoch: 40                # a validation every 40 steps: the checkpoint
 lr: 0.0005                        # [C] the paper's SGD 5e-6 for 100 epochs does not fit a 60-minute CPU budget
 weight_decay: 0.0001
 time_budget_min: 60
+patience: 2                       # stop two validated epochs after the best (the shipped run was stopped by hand so)
 validation_window_s: 10.0
 loss: {name: contrastive, margin: 50.0}   # [P] contrastive on unnormalised Euclidean distance, margin 50
 augment: {rotation_deg: 0.0, flips: false, translation_sigma: 0.0}   # points must stay where the image sees them

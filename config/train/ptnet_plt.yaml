@@ -15,6 +15,7 @@ steps_per_epoch: 40                # a validation every 40 steps: the checkpoint
 lr: 0.0003                        # [C] the paper gives none
 weight_decay: 0.0001
 time_budget_min: 60
+patience: 2                       # stop two validated epochs after the best (the shipped run was stopped by hand so)
 validation_window_s: 10.0
 loss: {name: triplet, margin: 0.2}   # [P] triplet margin loss; margin [C]
 augment: {rotation_deg: 180.0, unit: 50.0}   # full yaw; metric points: jitter and translation in units of 50 m

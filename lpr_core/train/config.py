@@ -37,6 +37,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     time_budget_min: float = 60.0  # stop after this much wall time (the checkpoint of the last full epoch stays)
+    patience: int = 0  # stop when this many validated epochs in a row did not beat the best one (0: run all epochs)
     num_threads: int = 2
     validation_window_s: float = 10.0  # loop-closure validation: matches older than this
     multistage_chunk: int = 0  # > 0: embed without grad, then backprop in chunks of this many clouds (MinkLoc3Dv2)
@@ -51,6 +52,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.loss.name not in LOSSES:
             raise ConfigError(f"loss.name must be one of {', '.join(LOSSES)}, not {self.loss.name!r}")
+        if self.patience < 0:
+            raise ConfigError(f"patience must be >= 0 (0: no early stop), got {self.patience}")
         if self.batch_size < 2 or self.epochs < 1:
             raise ConfigError(f"batch_size must be >= 2 and epochs >= 1 (got {self.batch_size}, {self.epochs})")
         if not 0 < self.positive_m < self.negative_m:

@@ -135,6 +135,10 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     first_step = step
     budget_s = config.time_budget_min * 60
     while epoch < config.epochs:
+        if config.patience and epoch - best_epoch >= config.patience:
+            print(f"no better validation in the {epoch - best_epoch} epochs since epoch {best_epoch} (patience "
+                  f"{config.patience}): stopping", file=sys.stderr)
+            break
         rng = np.random.default_rng([config.seed, epoch])
         batches = index.batches(config.batch_size, rng, config.pairs_per_anchor)
         if config.steps_per_epoch:
