@@ -88,6 +88,32 @@ def test_pair_masks_come_from_positions_with_an_ignored_band():
     assert all(len(b) == 4 for b in batches) and batches
 
 
+def test_one_sequence_batches_take_their_negatives_from_the_same_drive():
+    from lpr_core.datasets.base import PlaceSequence
+    from lpr_core.datasets.mining import PlaceIndex
+
+    class Drive(PlaceSequence):
+        def __init__(self, name: str) -> None:
+            xs = np.arange(0.0, 200.0, 1.0)
+            self.name, self.group = name, name
+            self.stamps_ns = np.arange(len(xs), dtype=np.int64) * 10**9
+            self.poses = np.tile(np.eye(4), (len(xs), 1, 1))
+            self.poses[:, 0, 3] = xs
+
+        def scan(self, i):
+            raise NotImplementedError
+
+    index = PlaceIndex([Drive(f"drive{k}") for k in range(4)], positive_m=3, negative_m=20)
+    mixed = index.batches(16, np.random.default_rng(0))
+    single = index.batches(16, np.random.default_rng(0), one_sequence=True)
+    assert len(single) == len(mixed) == 100  # 800 anchors, 8 per batch, each once
+    assert sorted(batch[k] for batch in single for k in range(0, 16, 2)) == list(range(800))  # anchors, each once
+    assert all(len({int(index.sequence_of[i]) for i in b}) == 1 for b in single)
+    assert sum(len({int(index.sequence_of[i]) for i in b}) == 1 for b in mixed) == 0
+    _, negative = index.pair_masks(single[0])
+    assert negative.any()  # places of the same drive more than 20 m apart
+
+
 def test_drifting_pseudo_labels_keep_positives_close_in_time_and_widen_the_negative_margin():
     from lpr_core.datasets.base import PlaceSequence
     from lpr_core.datasets.mining import PlaceIndex

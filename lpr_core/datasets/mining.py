@@ -85,17 +85,23 @@ class PlaceIndex:
         eye = np.eye(len(idx), dtype=bool)
         return positive & ~eye, negative & ~eye
 
-    def batches(self, batch_size: int, rng: np.random.Generator, pairs_per_anchor: int = 1) -> list[list[int]]:
+    def batches(self, batch_size: int, rng: np.random.Generator, pairs_per_anchor: int = 1,
+                one_sequence: bool = False) -> list[list[int]]:
         """One epoch of batches: each anchor (with at least one positive) brings `pairs_per_anchor` random positives,
-        so every element has a positive in its batch; anchors are shuffled and each appears once as anchor."""
-        anchors = [i for i in rng.permutation(len(self)) if len(self.positives(int(i)))]
+        so every element has a positive in its batch; anchors are shuffled and each appears once as anchor.
+        one_sequence: each batch's anchors come from one sequence, so its negatives are other places of the same
+        drive, not other drives (which a network can tell apart by their sensor and mount alone)."""
+        anchors = [int(i) for i in rng.permutation(len(self)) if len(self.positives(int(i)))]
         group = 1 + pairs_per_anchor
         per_batch = max(1, batch_size // group)
+        pools = [[a for a in anchors if self.sequence_of[a] == s] for s in range(len(self.sequences))] if one_sequence \
+            else [anchors]
+        chunks = [pool[start:start + per_batch] for pool in pools for start in range(0, len(pool) - per_batch + 1, per_batch)]
         out = []
-        for start in range(0, len(anchors) - per_batch + 1, per_batch):
+        for k in (rng.permutation(len(chunks)) if one_sequence else range(len(chunks))):
             batch: list[int] = []
-            for a in anchors[start:start + per_batch]:
-                positives = self.positives(int(a))
-                batch += [int(a), *(int(p) for p in rng.choice(positives, size=pairs_per_anchor, replace=True))]
+            for a in chunks[k]:
+                positives = self.positives(a)
+                batch += [a, *(int(p) for p in rng.choice(positives, size=pairs_per_anchor, replace=True))]
             out.append(batch)
         return out

@@ -31,6 +31,7 @@ class TrainConfig:
     max_positive_gap_s: float = 0.0  # pseudo-labelled (odometry) data: positives at most this far apart (0: any)
     batch_size: int = 16
     pairs_per_anchor: int = 1  # positives drawn per anchor into its batch
+    one_sequence_batches: bool = False  # each batch from one sequence: negatives are places, not other drives
     epochs: int = 8
     steps_per_epoch: int = 0  # 0: every anchor once per epoch
     lr: float = 1e-3

@@ -140,7 +140,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
                   f"{config.patience}): stopping", file=sys.stderr)
             break
         rng = np.random.default_rng([config.seed, epoch])
-        batches = index.batches(config.batch_size, rng, config.pairs_per_anchor)
+        batches = index.batches(config.batch_size, rng, config.pairs_per_anchor, config.one_sequence_batches)
         if config.steps_per_epoch:
             batches = batches[: config.steps_per_epoch]
         _train_mode(model, config)
