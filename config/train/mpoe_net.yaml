@@ -16,11 +16,10 @@ one_sequence_batches: true        # [C] negatives from the same drive: with anch
                                   # negatives were other drives (sensor, mount), and validation fell from epoch 1
 epochs: 40
 steps_per_epoch: 40                # a validation every 40 steps: the checkpoint is the best validated epoch
-lr: 0.0001                        # [P] Adam 1e-4 (the paper halves it every 5 of 30 epochs); at 3e-4 validation recall@1 fell from 0.43 (untrained) to 0.09 in two epochs
+lr: 0.0005                        # [C] 5e-4: its collapsed start (distances ~1e-4) spread too slowly at the paper's 1e-4 [P]. Adam 1e-4 (the paper halves it every 5 of 30 epochs); at 3e-4 validation recall@1 fell from 0.43 (untrained) to 0.09 in two epochs
 weight_decay: 0.0001
-time_budget_min: 60
-patience: 6                       # stop six validated epochs after the best: its descriptors start collapsed (distances ~1e-4)
-                                  # and spread slowly (epoch 4: 0.006 vs 0.018), so validation dips before it rises
+time_budget_min: 30
+patience: 4                       # stop four validated epochs after the best
 validation_window_s: 10.0
 loss: {name: hard_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] SOE-Net margin 0.5; second [C]. Four runs here (lr 3e-4 and 1e-4, yaw 180 and 30 degrees, this loss and the lazy quadruplet) all left positives as far apart as negatives (1.36-1.37 vs 1.46) and validation recall@1 at 0.09-0.19 (untrained 0.43): no checkpoint shipped
 augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
