@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 LPR=${LPR:-.venv/bin/lpr}
 OUT=${OUT:-train_out}
 mkdir -p checkpoints
-for model in ${MODELS:-fgf_net gcp_net mmdf ptnet_plt}; do  # MODELS=mpoe_net: trains, but lost to its untrained weights (README)
+for model in ${MODELS:-fgf_net gcp_net mmdf ptnet_plt mpoe_net}; do
   echo "== $LPR train --model $model --out $OUT/$model"
   "$LPR" train --model "$model" --out "$OUT/$model" --no-progress
   cp "$OUT/$model/$model.pt" "$OUT/$model/$model.pt.json" checkpoints/

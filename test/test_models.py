@@ -24,7 +24,7 @@ EXPECTED = {
     "ptnet_plt": (256, 50_000, 2_600_000),
 }
 CHECKPOINT_LIMIT_BYTES = 10 * 1024 * 1024
-SHIPPED = ("fgf_net", "mmdf", "gcp_net", "ptnet_plt")  # the networks with a trained checkpoint in checkpoints/
+SHIPPED = ("fgf_net", "mmdf", "gcp_net", "ptnet_plt", "mpoe_net")  # each network has a trained checkpoint in checkpoints/
 LEARNED = [name for name in REGISTRY if name in available() and model_class(name).needs_checkpoint]
 
 
@@ -139,7 +139,6 @@ def test_lpr_models_json_lists_each_networks_shipped_checkpoint_and_the_node_loa
     assert main(["models", "--json"]) == 0
     rows = {row["name"]: row for row in json.loads(capsys.readouterr().out)}
     assert rows["scan_context"]["checkpoint"] is None  # training-free
-    assert rows["mpoe_net"]["checkpoint"] is None  # no trained MPOE-Net beat its untrained weights yet (README)
     for name in SHIPPED:
         path = Path(rows[name]["checkpoint"])
         assert path.is_file() and path.stat().st_size <= CHECKPOINT_LIMIT_BYTES, f"{name}: {path}"

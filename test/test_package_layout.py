@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-NETWORKS = ("fgf_net", "mmdf", "gcp_net", "ptnet_plt")  # those with a shipped checkpoint (MPOE-Net: none yet)
+NETWORKS = ("fgf_net", "mmdf", "gcp_net", "ptnet_plt", "mpoe_net")  # each ships a checkpoint
 
 
 def tracked_files() -> list[str]:
