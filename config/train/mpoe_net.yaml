@@ -21,7 +21,7 @@ weight_decay: 0.0001
 time_budget_min: 30
 patience: 4                       # stop four validated epochs after the best
 validation_window_s: 10.0
-loss: {name: hard_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] SOE-Net margin 0.5; second [C]. Four runs here (lr 3e-4 and 1e-4, yaw 180 and 30 degrees, this loss and the lazy quadruplet) all left positives as far apart as negatives (1.36-1.37 vs 1.46) and validation recall@1 at 0.09-0.19 (untrained 0.43): no checkpoint shipped
+loss: {name: hard_quadruplet, margin: 0.5, second_margin: 0.2}   # [P] SOE-Net margin 0.5; second [C]. With mixed batches and BatchNorm in training mode, four runs (lr 3e-4 and 1e-4, yaw 180 and 30 degrees, this loss and the lazy quadruplet) left positives as far apart as negatives (1.36-1.37 vs 1.46) and validation recall@1 at 0.09-0.19 (untrained 0.43)
 augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
 freeze_batchnorm: true            # [C] untrained, in training mode, its batch statistics put two scans 2 m apart as far
                                   # apart as two places (1.40 vs 1.45; GCP-Net 0.88 vs 1.46); in eval mode 1e-4 vs 2e-4.
