@@ -54,7 +54,7 @@ def test_kitti_frames_scan_context_and_histogram_find_consecutive_frames(real_da
     table = (tmp_path / "out" / "results.md").read_text()
     for method in (REFERENCE, HISTOGRAM, MAP_CLOSURES):
         assert f"| {method} | {label} |" in table
-    assert "| scan_context | sequences | — | — | 1.000 | 1.000 |" in table
+    assert "| scan_context | sequences | — | — | — | 1.000 | 1.000 |" in table  # F1max, R@1, R@1 reverse: no revisits
     stored = json.loads((tmp_path / "out" / "results.json").read_text())
     assert {f["method"] for f in stored["figures"]} == {REFERENCE, HISTOGRAM, MAP_CLOSURES}
     assert any(p.name.startswith("recall_at_n_") and p.stat().st_size > 1000 for p in written)
