@@ -189,7 +189,10 @@ def malformed_clouds(scan: Scan) -> dict[str, object]:
 
 def test_malformed_empty_and_nan_clouds_are_skipped_counted_and_the_node_goes_on(node_factory, client, kitti_scans):
     # novelty 0: the same scan twice with nothing between would otherwise count as a robot standing still
-    node = node_factory("-p", RELIABLE, "-p", "exclusion_window_s:=1.0", "-p", "novelty_threshold:=0.0")
+    # queue 20, reader depth 50: eight messages in 0.3 s must all reach the worker even on a loaded machine (a
+    # fresh-clone CI run dropped one from the default queue of 5 while the worker was slow)
+    node = node_factory("-p", RELIABLE, "-p", "exclusion_window_s:=1.0", "-p", "novelty_threshold:=0.0",
+                        "-p", "queue_size:=20", "-p", "qos_overrides./points.subscription.depth:=50")
     assert client.wait_for_subscriber(), node.output()
     bad = malformed_clouds(kitti_scans[0])
     for msg in bad.values():
@@ -202,6 +205,7 @@ def test_malformed_empty_and_nan_clouds_are_skipped_counted_and_the_node_goes_on
     client.points_pub.publish(cloud(kitti_scans[0], 10 * SECOND))
     client.points_pub.publish(cloud(kitti_scans[0], 20 * SECOND))
     diag = client.wait_until(lambda d: d["keyframes"] == "2", timeout=60)
+    assert diag["scans_dropped_queue_full"] == "0" and diag["scans_received"] == str(len(bad) + 4), diag
     assert diag["scans_malformed"] == str(len(bad)), node.output()
     assert diag["scans_rejected"] == "2"
     assert diag["keyframes"] == "2"
