@@ -79,11 +79,10 @@ class SensorInputs:
 
     def ready(self, scan: Scan) -> bool:
         """Whether everything that can still arrive for this scan has arrived."""
-        latest_odom = self.poses.latest_stamp_ns()
-        if latest_odom is None:
+        if self.poses.latest_stamp_ns() is None:
             if self.expects_odometry:
                 return False
-        elif latest_odom < sweep_end_ns(scan):
+        elif self.odometry_late(scan):
             return False
         if self.camera is None:
             return True

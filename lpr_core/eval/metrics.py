@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lpr_core.geometry import wrap_angle
+
 
 def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distances between the rows of a (N x D) and b (M x D), float64."""
@@ -96,8 +98,7 @@ def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: n
         revisit[i] = bool(visits)
         if visits and yaw is not None:
             nearest = min(visits, key=lambda k: float(np.linalg.norm(positions[k] - positions[i])))
-            turned = np.angle(np.exp(1j * (yaw[i] - yaw[nearest])))
-            reverse[i] = abs(turned) > np.pi / 2
+            reverse[i] = abs(wrap_angle(yaw[i] - yaw[nearest])) > np.pi / 2
     has = best_j >= 0
     gap = np.full(n, np.inf)
     gap[has] = np.linalg.norm(positions[has] - positions[best_j[has]], axis=1)
@@ -116,8 +117,3 @@ def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: n
                              float(thresholds[best]) if best >= 0 else float("nan"), int(revisit.sum()),
                              float((true_match & revisit).sum() / max(int(revisit.sum()), 1)), int(reverse.sum()),
                              float((true_match & reverse & (best_d < no_match)).sum() / reverse.sum()) if reverse.any() else None)
-
-
-def pose_yaw(poses: np.ndarray) -> np.ndarray:
-    """Heading (rad) of each 4x4 pose's x axis in the horizontal plane."""
-    return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])

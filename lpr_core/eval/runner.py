@@ -37,7 +37,8 @@ from lpr_core.datasets.base import PlaceSequence, open_dataset
 from lpr_core.datasets.cache import PreparedCache, default_cache_root
 from lpr_core.errors import ConfigError
 from lpr_core.eval.baselines import NO_MATCH_DISTANCE, RangeHeightHistogram, map_closures_sequence
-from lpr_core.eval.metrics import loop_closure_pr, pairwise_distances, pose_yaw, retrieval_recall
+from lpr_core.eval.metrics import loop_closure_pr, pairwise_distances, retrieval_recall
+from lpr_core.geometry import pose_yaw
 from lpr_core.models.base import DescriptorModel
 
 GROUP_OFFSET_M = 1e7  # pooled retrieval: groups are moved this far apart so that no position matches across them
@@ -258,7 +259,7 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
     scores, reverse = [], []
     for seq, d in zip(sequences, distances, strict=True):
         r = loop_closure_pr(np.zeros((len(seq), 1)), seq.positions, seq.stamps_ns, config.exclusion_window_s,
-                            config.tp_m, config.fp_m, distance=d, yaw=pose_yaw(seq.poses),
+                            config.tp_m, config.fp_m, distance=d, yaw=np.array([pose_yaw(T) for T in seq.poses]),
                             no_match=np.inf if unreported is None else unreported)
         precision, recall, thresholds = r.precision, r.recall, r.thresholds
         f1_max, recall_at_1, threshold = r.f1_max, r.recall_at_1, r.threshold_at_f1_max
