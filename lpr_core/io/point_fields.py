@@ -122,8 +122,9 @@ def scan_dtype(fields: Sequence[FieldSpec], itemsize: int, error: Callable[[str]
 def records_to_scan(records: np.ndarray, stamp_ns: int, frame_id: str) -> Scan:
     """Structured records (any shape, row-major order kept) under Scan role names -> Scan, NaN/inf points dropped."""
     points = np.empty((*records.shape, 3), dtype=np.float32)
-    for i, axis in enumerate("xyz"):
-        points[..., i] = records[axis]
+    with np.errstate(over="ignore"):  # float64 beyond float32's range becomes inf: dropped below with NaN/inf
+        for i, axis in enumerate("xyz"):
+            points[..., i] = records[axis]
     points = points.reshape(-1, 3)
     valid = np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])  # 20x faster than .all(axis=1)
     dropped = int(valid.size - np.count_nonzero(valid))
