@@ -2,19 +2,23 @@
 # Simulated drives only (the shipped checkpoint must not be trained on KITTI/MulRan, CC BY-NC-SA): three sensors,
 # randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
 model: fgf_net
-data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
-validation: ["sim:900:hdl64"]     # held out: another world, never trained on
-sim: {scans: 500, camera: false, randomize: true}
+data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:104:os128", "sim:105:vlp16",
+       "sim:106:hdl64", "sim:107:os128", "sim:108:vlp16", "sim:109:hdl64", "sim:110:os128", "sim:111:vlp16"]
+                                  # twelve worlds of 300 scans, as MPOE-Net (four of 500 before one-drive batches)
+validation: ["sim:901:hdl64"]     # held out: another world, never trained on (lpr eval reports on sim:900)
+sim: {scans: 300, camera: false, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
 positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
 negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 3                # four views of each place per batch: Smooth-AP ranks several positives
+one_sequence_batches: true        # [C] negatives from the same drive, not other drives (sensor, mount): see mpoe_net.yaml
 epochs: 20
 steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
 lr: 0.001                         # [R] MinkLoc3Dv2: Adam 1e-3, weight decay 1e-4
 weight_decay: 0.0001
 time_budget_min: 60
+patience: 2                       # stop two validated epochs after the best
 validation_window_s: 10.0
 loss: {name: truncated_smooth_ap, tau: 0.01, positives_per_query: 4}   # [P, R MinkLoc3Dv2]
 augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
