@@ -21,7 +21,9 @@ from msg_adapters.pointcloud2 import pointcloud2_to_scan, scan_to_pointcloud2
 
 IN_TEST = 2000
 SECOND = 1_000_000_000
-FUZZ = settings(max_examples=IN_TEST, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+# derandomize: the same 2000 draws every run, so a failure in CI reproduces; `make soak` keeps drawing new ones
+FUZZ = settings(max_examples=IN_TEST, deadline=None, database=None, derandomize=True,
+                suppress_health_check=list(HealthCheck))
 
 
 def decode_or_refuse(msg: Any) -> None:
@@ -80,6 +82,19 @@ def test_a_negative_stamp_is_refused() -> None:
     msg.header.stamp.sec = -467368  # a broken bridge; seeding and keyframe stamps assume ROS time >= 0
     with pytest.raises(MessageFormatError, match=r"header\.stamp is negative"):
         pointcloud2_to_scan(msg)
+
+
+def test_float64_coordinates_beyond_float32_are_dropped_without_warnings() -> None:
+    # found by a random draw of the fuzz test above: casting 1.65e40 to float32 raised numpy's overflow warning
+    from msg_adapters.pointcloud2 import records_to_pointcloud2
+
+    records = np.zeros(3, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+    records["x"] = [1.0, 1.65e40, -1e300]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        scan = pointcloud2_to_scan(records_to_pointcloud2(records, rosbags_kit(), SECOND, "lidar"))
+    assert scan.points.tolist() == [[1.0, 0.0, 0.0]]
+    assert scan.points.dtype == np.float32
 
 
 def test_nan_and_huge_ring_and_time_values_decode_without_warnings() -> None:
