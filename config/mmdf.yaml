@@ -11,6 +11,7 @@
     candidate_threshold: 0.0           # with verification: candidates up to this go to ICP (0: distance_threshold)
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
+    yaw_views: 1                    # camera model: its points must stay in the camera's view (2 is refused)
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
     keyframe_distance_m: 1.0        # with odometry: a keyframe after this much travel ...
     keyframe_rotation_deg: 10.0     # ... or this much rotation

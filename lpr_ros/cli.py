@@ -9,7 +9,8 @@ import sys
 
 from lpr_core.errors import LprError
 
-COMMANDS = ("sim", "replay", "play", "descriptors", "models", "train", "eval", "detect", "graph", "db", "bench")
+COMMANDS = ("sim", "replay", "play", "descriptors", "models", "train", "calibrate", "eval", "detect", "graph", "db",
+            "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

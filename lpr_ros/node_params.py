@@ -70,7 +70,8 @@ DESCRIPTIONS = {
 }
 
 # What fixes the keyframe database (or the node's wiring): declared read_only, set at start only.
-FIXES_DATABASE = ("model", "checkpoint", "device", "database_path", "database_index", "verification", "icp.voxel_size_m")
+FIXES_DATABASE = ("model", "checkpoint", "device", "yaw_views", "database_path", "database_index", "verification",
+                  "icp.voxel_size_m")
 RESTART_ONLY = ("num_threads", "camera_slop_s", "camera_extrinsic", "lidar_extrinsic")
 # Ranges where there is one (inclusive). validate() still checks what depends on other values.
 RANGES: dict[str, tuple[float, float]] = {
@@ -80,6 +81,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "odometry_slack_m": (0.0, 1000.0),
     "exclusion_window_s": (0.0, 86400.0),
     "top_k": (1, 100),
+    "yaw_views": (1, 8),
     "keyframe_every_n": (1, 1000),
     "keyframe_distance_m": (0.0, 1000.0),
     "keyframe_rotation_deg": (0.0, 360.0),

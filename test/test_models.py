@@ -128,6 +128,35 @@ def test_a_few_optimiser_steps_lower_a_triplet_loss(sim_scans):
         assert math.isfinite(first) and float(loss()) < first, name
 
 
+def test_yaw_views_2_gives_a_scan_turned_half_round_about_the_sensor_its_descriptor(sim_scans):
+    """A street driven the other way: the same place seen by a sensor turned 180 degrees. PTNet-PLT's descriptor
+    depends on the heading (its inputs are x, y, theta; its cubes are axis-aligned); with yaw_views 2 the turned
+    scan describes nearly as the original, closer than another place, and the database digest changes with it."""
+    from dataclasses import replace
+
+    scan, far = sim_scans[0], sim_scans[2]
+    turned = replace(scan, points=scan.points * np.array([-1.0, -1.0, 1.0], np.float32), camera=None)
+    gaps = {}
+    for views in (1, 2):
+        config = load_detector_config(model="ptnet_plt", overrides={"checkpoint": "none", "yaw_views": views,
+                                                                    "distance_threshold": 1.0})
+        m = load_model(config, warn=lambda text: None)
+        d = m.describe([m.prepare(s) for s in (scan, turned, replace(far, camera=None))])
+        gaps[views] = (float(np.linalg.norm(d[0] - d[1])), float(np.linalg.norm(d[0] - d[2])), m.schema_digest())
+        assert np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)  # still unit descriptors (L2 threshold)
+    assert gaps[2][0] < 0.25 * gaps[1][0], gaps
+    assert gaps[2][0] < gaps[2][1], gaps  # the turned scan is nearer than another place
+    assert gaps[1][2] != gaps[2][2]  # a database built with one yaw_views is refused under the other
+
+
+@pytest.mark.parametrize("name", ["mmdf", "scan_context"])
+def test_yaw_views_is_refused_where_it_cannot_apply(name):
+    from lpr_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=f"yaw_views 2 does not apply to model {name}"):
+        load_detector_config(model=name, overrides={"yaw_views": 2, "checkpoint": "none"})
+
+
 def test_lpr_models_json_lists_each_networks_shipped_checkpoint_and_the_node_loads_it(capsys, sim_scans):
     """`checkpoint: ""` is the shipped, trained checkpoint: other weights than the untrained ones, its sidecar's
     calibrated threshold, the command that made it and its validation figures beside the untrained network's."""
@@ -147,6 +176,7 @@ def test_lpr_models_json_lists_each_networks_shipped_checkpoint_and_the_node_loa
         assert all(spec.startswith("sim:") for spec in sidecar["training"]["data"])  # simulated data only (licences)
         assert sidecar["training"]["steps"] > 0 and np.isfinite(sidecar["metrics"]["val_recall_at_1"])
         shipped = load_model(load_detector_config(model=name), warn=lambda text: None)
-        assert shipped.calibrated_threshold == pytest.approx(sidecar["distance_threshold"])
+        calibrated = (sidecar.get("distance_thresholds") or {}).get(str(shipped.yaw_views), sidecar["distance_threshold"])
+        assert shipped.calibrated_threshold == pytest.approx(calibrated), f"{name} at yaw_views {shipped.yaw_views}"
         scans = [shipped.prepare(s) for s in sim_scans[:1]]
         assert not np.allclose(shipped.describe(scans), model_of(name).describe(scans), atol=1e-4), f"{name}: untrained"

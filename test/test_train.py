@@ -111,3 +111,41 @@ def test_train_stops_when_validation_has_not_improved_for_patience_epochs(tiny_c
     assert len({_score(r) for r in rows}) == 1  # the untrained network's figures, every time
     assert "(patience 2): stopping" in capsys.readouterr().err
     assert json.loads((out / "gcp_net.pt.json").read_text())["training"]["epochs"] == 1
+
+
+def test_lpr_calibrate_records_a_threshold_per_yaw_views_that_the_node_takes(tiny_config: Path, tmp_path: Path,
+                                                                             capsys: pytest.CaptureFixture) -> None:
+    from lpr_core.detector import distance_threshold
+    from lpr_core.errors import ConfigError
+
+    one_epoch = {**TINY, "epochs": 1, "steps_per_epoch": 1}
+    tiny_config.write_text(yaml.safe_dump(one_epoch))
+    out = tmp_path / "run"
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
+                 "--threads", "1"]) == 0
+    checkpoint = out / "gcp_net.pt"
+    before = json.loads(Path(f"{checkpoint}.json").read_text())
+    weights = checkpoint.read_bytes()
+    capsys.readouterr()
+    assert main(["calibrate", "--model", "gcp_net", "--checkpoint", str(checkpoint), "--config", str(tiny_config),
+                 "--yaw-views", "1", "4", "--threads", "1"]) == 0
+    assert "gcp_net yaw_views 4: distance_threshold" in capsys.readouterr().out
+    after = json.loads(Path(f"{checkpoint}.json").read_text())
+    assert checkpoint.read_bytes() == weights  # the weights are not touched: databases built with them stay valid
+    assert {k: v for k, v in after.items() if k not in ("distance_thresholds", "calibration")} == before
+    assert set(after["distance_thresholds"]) == {"1", "4"} and all(t > 0 for t in after["distance_thresholds"].values())
+    assert after["calibration"]["4"]["command"].startswith("lpr calibrate --model gcp_net ")
+    assert after["calibration"]["4"]["metrics"]["val_threshold"] == after["distance_thresholds"]["4"]
+    # the node's threshold is the one calibrated for the yaw_views it runs with; none for an uncalibrated count
+    for views in (1, 4):
+        config = load_detector_config(None, "gcp_net", {"checkpoint": str(checkpoint), "yaw_views": views})
+        assert distance_threshold(config, load_model(config, warn=lambda t: None)) == after["distance_thresholds"][str(views)]
+    config = load_detector_config(None, "gcp_net", {"checkpoint": str(checkpoint), "yaw_views": 3})
+    with pytest.raises(ConfigError, match="no calibrated distance_threshold"):
+        distance_threshold(config, load_model(config, warn=lambda t: None))
+    # a corrupt sidecar is refused by name and left as it was
+    Path(f"{checkpoint}.json").write_text("{not json")
+    assert main(["calibrate", "--model", "gcp_net", "--checkpoint", str(checkpoint), "--config", str(tiny_config),
+                 "--threads", "1"]) != 0
+    assert "gcp_net.pt.json is unreadable" in capsys.readouterr().err
+    assert Path(f"{checkpoint}.json").read_text() == "{not json"

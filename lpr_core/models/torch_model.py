@@ -28,7 +28,7 @@ import torch
 from lpr_core.errors import ConfigError
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models.base import DescriptorModel, ModelParams, l2_distance
-from lpr_core.preprocess import PreparedScan, PreprocessConfig
+from lpr_core.preprocess import PreparedScan, PreprocessConfig, turned_about_sensor
 
 UNTRAINED = "none"  # the checkpoint value that asks for untrained weights
 INIT_SEED = 0  # untrained weights are drawn from this seed: the same on every run
@@ -73,7 +73,10 @@ class TorchDescriptorModel(DescriptorModel):
     """A DescriptorModel whose descriptor is a torch network's output (also its search key; L2 distance).
 
     Subclasses give build_network(), descriptor_dim and, where their inputs are more than `points`, to_tensors().
-    Their Params carry `input_points`, the point count the network was built for."""
+    Their Params carry `input_points`, the point count the network was built for. With yaw_views V > 1 (set by
+    load_model from the detector config), a descriptor is the sum of the network's descriptors of the scan turned
+    about the sensor by k * 360 / V degrees, rescaled to their mean norm: V = 2 makes a street driven the other way
+    give the same descriptor, whatever the network learned."""
 
     needs_checkpoint = True
     normalized_input: ClassVar[bool] = True  # the network expects points scaled into [-1, 1] (preprocessing.normalize)
@@ -88,6 +91,7 @@ class TorchDescriptorModel(DescriptorModel):
         self.weights: str | None = None  # the loaded checkpoint's path, UNTRAINED, or None before either
         self._weights_digest = ""
         self.sidecar_info: dict[str, Any] = {}
+        self.yaw_views = 1
 
     @abstractmethod
     def build_network(self) -> torch.nn.Module:
@@ -113,6 +117,17 @@ class TorchDescriptorModel(DescriptorModel):
         """The network on to_tensors() output (moved to the model's device): B x descriptor_dim."""
         return self.network(**{k: v.to(self.torch_device) for k, v in inputs.items()})
 
+    def embed_views(self, batch: Sequence[PreparedScan]) -> torch.Tensor:
+        """B x descriptor_dim descriptors of prepared scans: the network's, or its yaw_views sum (class docstring)."""
+        views = self.yaw_views
+        if views <= 1:
+            return self.embed(self.to_tensors(batch))
+        turned = [turned_about_sensor(p, 2 * np.pi * k / views) for k in range(views) for p in batch]
+        out = self.embed(self.to_tensors(turned)).reshape(views, len(batch), -1)
+        total = out.sum(dim=0)
+        mean_norm = out.norm(dim=2).mean(dim=0, keepdim=True).T
+        return total * (mean_norm / total.norm(dim=1, keepdim=True).clamp_min(1e-12))
+
     @property
     def descriptor_shape(self) -> tuple[int, ...]:
         return (self.descriptor_dim,)
@@ -130,7 +145,7 @@ class TorchDescriptorModel(DescriptorModel):
             raise ConfigError(f"model {self.name} has no weights loaded (set the checkpoint parameter, or "
                               f"checkpoint: {UNTRAINED} for untrained weights)")
         with torch.inference_mode():
-            out = self.embed(self.to_tensors(batch))
+            out = self.embed_views(batch)
         return out.float().cpu().numpy().reshape(len(batch), self.descriptor_dim)
 
     def key(self, descriptors: np.ndarray) -> np.ndarray:
@@ -180,10 +195,20 @@ class TorchDescriptorModel(DescriptorModel):
         self._weights_digest = file_digest(path)
         self.sidecar_info = {k: v for k, v in sidecar.items() if k not in mine}
 
+    def schema_digest(self) -> str:
+        base = super().schema_digest()
+        if self.yaw_views == 1:
+            return base
+        return hashlib.sha256(f"{base}:yaw_views={self.yaw_views}".encode()).hexdigest()[:16]
+
     @property
     def calibrated_threshold(self) -> float | None:
-        """The distance_threshold calibrated on validation data when the checkpoint was trained, if recorded."""
-        value = self.sidecar_info.get("distance_threshold")
+        """The distance_threshold calibrated on validation data for this yaw_views, if the sidecar records one:
+        `distance_threshold` is the one of the training's validation (at the sidecar's `yaw_views`, 1 when absent),
+        `distance_thresholds` holds those `lpr calibrate` added, by yaw_views."""
+        value = (self.sidecar_info.get("distance_thresholds") or {}).get(str(self.yaw_views))
+        if value is None and self.yaw_views == int(self.sidecar_info.get("yaw_views", 1)):
+            value = self.sidecar_info.get("distance_threshold")
         return float(value) if isinstance(value, (int, float)) and value > 0 else None
 
 

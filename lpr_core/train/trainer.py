@@ -62,7 +62,7 @@ def build_model(config: TrainConfig, params_file: str | None = None) -> TorchDes
 
 def describe_sequence(model: DescriptorModel, cache: PreparedCache, sequence: PlaceSequence, batch: int = 16) -> np.ndarray:
     """Descriptors (N x descriptor size, flattened) of every scan of a sequence through the cache: a learned model
-    in eval mode through to_tensors() and embed(), a training-free one through describe()."""
+    in eval mode through embed_views() (its yaw_views, as at inference), a training-free one through describe()."""
     rows = []
     if not isinstance(model, TorchDescriptorModel):
         for start in range(0, len(sequence), batch):
@@ -74,7 +74,7 @@ def describe_sequence(model: DescriptorModel, cache: PreparedCache, sequence: Pl
     with torch.inference_mode():
         for start in range(0, len(sequence), batch):
             prepared = [cache.get(sequence, i) for i in range(start, min(start + batch, len(sequence)))]
-            rows.append(model.embed(model.to_tensors(prepared)).float().cpu().numpy())
+            rows.append(model.embed_views(prepared).float().cpu().numpy())
     model.network.train(was_training)
     return np.concatenate(rows) if rows else np.zeros((0, model.descriptor_dim), np.float32)
 
@@ -231,12 +231,13 @@ def _step(model: TorchDescriptorModel, optimiser: torch.optim.Optimizer, prepare
 def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig, command: str, epoch: int, step: int,
                      elapsed_s: float, validation: dict[str, float], untrained: dict[str, float]) -> None:
     info: dict[str, Any] = {
-        "training": {"command": command, "commit": _commit(), "data": list(config.data),
+        "training": {"command": command, "commit": commit(), "data": list(config.data),
                      "validation_data": list(config.validation), "epochs": epoch, "steps": step, "seed": config.seed,
                      "wall_time_s": round(elapsed_s, 1),
                      "config": _jsonable(asdict(config))},
         "metrics": validation,
         "untrained_metrics": untrained,
+        "yaw_views": model.yaw_views,  # the descriptors validated (and the threshold calibrated) are of this many views
     }
     threshold = validation.get("val_threshold", float("nan"))
     if np.isfinite(threshold) and threshold > 0:
@@ -260,7 +261,8 @@ def _finite_mean(values: list[float]) -> float:
     return float(np.mean(finite)) if finite else float("nan")
 
 
-def _commit() -> str:
+def commit() -> str:
+    """The git commit of this checkout ("" when it is not one, e.g. an installed package)."""
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
                               cwd=Path(__file__).resolve().parents[2]).stdout.strip()

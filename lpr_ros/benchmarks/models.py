@@ -1,7 +1,8 @@
 """`lpr bench models`: per model, CPU latency per scan at batch 1 with 2 torch threads (the node's num_threads),
 split into preprocessing (model.prepare: crop, ground removal, voxel grid, sampling), to_tensors (FPS ordering,
 per-point features, image resize) and the network; forward MACs (torch's FlopCounterMode: FLOPs / 2) and the
-process's peak memory. Each model runs in a fresh process, so its RSS is its own.
+process's peak memory. Each model runs in a fresh process, so its RSS is its own. A model whose config sets
+yaw_views V runs its network on V turned copies of the scan (one batch), as its descriptors need.
 
 The scan is a real KITTI scan (05/000002, ~127k points) when ../shared is present, else a simulated HDL-64 scan;
 MMDF gets the simulator's camera image (or KITTI object frame 000000's image and calibration). Weights are untrained
@@ -16,6 +17,9 @@ import resource
 import subprocess
 import sys
 import time
+from typing import Any
+
+import numpy as np
 
 from lpr_core.timing import Timing
 from lpr_ros.benchmarks import BenchOptions, BenchRow, real_data_dir
@@ -42,6 +46,14 @@ def _scan(needs_camera: bool):  # -> (Scan, str)
     return simulate_drive(SimConfig(scans=1, camera=needs_camera, trajectory="loop")).frame(0).scan, "simulated HDL-64"
 
 
+def views(model: Any, prepared: Any) -> list:
+    """The scans a learned model's network takes for one descriptor: the scan turned yaw_views times."""
+    from lpr_core.preprocess import turned_about_sensor
+
+    return [prepared] if model.yaw_views == 1 else \
+        [turned_about_sensor(prepared, 2 * np.pi * k / model.yaw_views) for k in range(model.yaw_views)]
+
+
 def measure(model_name: str, repeat: int) -> dict:
     """Time one model in this process (called in a fresh subprocess by run())."""
     import torch
@@ -62,7 +74,7 @@ def measure(model_name: str, repeat: int) -> dict:
             t0 = time.perf_counter()
             prepared = model.prepare(scan)
             t1 = time.perf_counter()
-            inputs = model.to_tensors([prepared])
+            inputs = model.to_tensors(views(model, prepared))  # the config's yaw_views: that many scans a descriptor
             t2 = time.perf_counter()
             model.embed(inputs)
             t3 = time.perf_counter()
@@ -74,6 +86,7 @@ def measure(model_name: str, repeat: int) -> dict:
             model.embed(inputs)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"model": model_name, "source": source, "points": len(scan), "parameters": model.parameter_count,
+            "yaw_views": model.yaw_views,
             "macs_m": counter.get_total_flops() / 2e6, "peak_rss_mb": peak_mb,
             "rss_before_mb": rss_before / 1024, "stages": {k: v for k, v in stages.items()}}
 
@@ -94,7 +107,7 @@ def run(options: BenchOptions) -> list[BenchRow]:
             continue
         result = json.loads(done.stdout.strip().splitlines()[-1])
         for stage, samples in result["stages"].items():
-            extra = {"points": result["points"], "scan": result["source"]}
+            extra = {"points": result["points"], "scan": result["source"], "yaw_views": result["yaw_views"]}
             if stage == "total":
                 extra |= {"params": result["parameters"], "MMACs": round(result["macs_m"], 1),
                           "peak_rss_mb": round(result["peak_rss_mb"], 1)}
