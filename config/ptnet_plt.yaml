@@ -13,7 +13,8 @@
     candidate_threshold: 0.0           # with verification: candidates up to this go to ICP (0: distance_threshold)
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
-    yaw_views: 1                    # 2: the descriptor summed over the scan turned 0 and 180 deg (reverse revisits), 2 passes
+    yaw_views: 2                    # [C] the descriptor summed over the scan turned 0 and 180 deg: reverse revisits match
+                                    # (validation recall@1 0.335 -> 0.68, F1max 0.385 -> 0.615) on world 901; 2 network passes a scan
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
     keyframe_distance_m: 1.0        # with odometry: a keyframe after this much travel ...
     keyframe_rotation_deg: 10.0     # ... or this much rotation

@@ -2,7 +2,8 @@
 # Regenerate the shipped checkpoints: `lpr train` of each model with its config/train/<model>.yaml (simulated data
 # only), then copy <model>.pt and its sidecar into checkpoints/. Resumable: run it again after a stop and each
 # training continues from OUT/<model>/state.pt. MODELS and OUT may be set in the environment. Each checkpoint is
-# the best validated epoch of its run (lpr train keeps it), at most time_budget_min of config/train/<model>.yaml.
+# the best validated epoch of its run (lpr train keeps it), at most time_budget_min of config/train/<model>.yaml;
+# validation runs at the node's yaw_views (config/<model>.yaml), so the sidecar's threshold is for the count the node uses.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 LPR=${LPR:-.venv/bin/lpr}

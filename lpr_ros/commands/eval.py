@@ -35,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-closures-map-m", type=float, default=100.0,
                         help="MapClosures: a new local map after this much travel (default 100, its pipeline's)")
     parser.add_argument("--no-map-closures", action="store_true", help="leave MapClosures out")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads of the learned models (default 2)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -79,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
                         data_options=data_options(args.data_option),
                         exclusion_window_s=args.exclusion_window_s, retrieval_m=args.retrieval_m,
                         retrieval_exclude_s=args.retrieval_exclude_s, timing_scans=args.timing_scans,
-                        map_closures=not args.no_map_closures, map_closures_map_m=args.map_closures_map_m)
+                        map_closures=not args.no_map_closures, map_closures_map_m=args.map_closures_map_m,
+                        num_threads=args.threads)
     command = "lpr " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:]))
     results = evaluate(config, progress=not args.no_progress, command=command)
     written = write_report(results, args.out)
