@@ -19,6 +19,12 @@ def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def yaw_matrix(yaw: float) -> np.ndarray:
+    """3x3 float32 rotation by yaw (radians) about +z, for turning N x 3 float32 points (`points @ R.T`)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=np.float32)
+
+
 def yaw_pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     """4x4 transform at (x, y, z) turned by yaw (radians) about +z."""
     return make_pose(Rotation.from_euler("z", yaw).as_matrix(), np.array([x, y, z]))

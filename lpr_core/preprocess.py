@@ -88,8 +88,9 @@ def turned_about_sensor(scan: PreparedScan, yaw: float) -> PreparedScan:
     """The prepared scan as the sensor would see it turned by -yaw at the same place: its points turned by yaw
     (radians) about the sensor's vertical axis, in the prepared units (about the sensor, not the centroid that
     normalisation centres on). Camera frames do not turn with it: camera models never take turned scans."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=np.float32)
+    from lpr_core.geometry import yaw_matrix
+
+    R = yaw_matrix(yaw)
     offset = np.zeros(3, np.float32) if scan.offset is None else np.asarray(scan.offset, np.float32)
     shift = (R @ offset - offset) / np.float32(scan.scale)  # (R (p s + o) - o) / s = R p + (R o - o) / s
     return replace(scan, points=(scan.points @ R.T + shift).astype(np.float32), camera=None)

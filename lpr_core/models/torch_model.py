@@ -117,13 +117,19 @@ class TorchDescriptorModel(DescriptorModel):
         """The network on to_tensors() output (moved to the model's device): B x descriptor_dim."""
         return self.network(**{k: v.to(self.torch_device) for k, v in inputs.items()})
 
-    def embed_views(self, batch: Sequence[PreparedScan]) -> torch.Tensor:
-        """B x descriptor_dim descriptors of prepared scans: the network's, or its yaw_views sum (class docstring)."""
+    def views_of(self, batch: Sequence[PreparedScan]) -> list[PreparedScan]:
+        """What the network takes for the descriptors of `batch`: with yaw_views V, each scan turned by k * 360 / V
+        degrees about the sensor, view by view (V x B scans); the batch itself when V is 1."""
         views = self.yaw_views
         if views <= 1:
+            return list(batch)
+        return [turned_about_sensor(p, 2 * np.pi * k / views) for k in range(views) for p in batch]
+
+    def embed_views(self, batch: Sequence[PreparedScan]) -> torch.Tensor:
+        """B x descriptor_dim descriptors of prepared scans: the network's, or its yaw_views sum (class docstring)."""
+        if self.yaw_views <= 1:
             return self.embed(self.to_tensors(batch))
-        turned = [turned_about_sensor(p, 2 * np.pi * k / views) for k in range(views) for p in batch]
-        out = self.embed(self.to_tensors(turned)).reshape(views, len(batch), -1)
+        out = self.embed(self.to_tensors(self.views_of(batch))).reshape(self.yaw_views, len(batch), -1)
         total = out.sum(dim=0)
         mean_norm = out.norm(dim=2).mean(dim=0, keepdim=True).T
         return total * (mean_norm / total.norm(dim=1, keepdim=True).clamp_min(1e-12))
@@ -171,8 +177,10 @@ class TorchDescriptorModel(DescriptorModel):
         return {**json.loads(json.dumps(identity)), **(info or {})}
 
     def save_checkpoint(self, path: str | Path, info: dict[str, Any] | None = None) -> None:
-        """Write the state dict and its JSON sidecar, each atomically (temporary file, then rename)."""
+        """Write the state dict and its JSON sidecar, each atomically (temporary file, then rename). The sidecar
+        records this model's yaw_views: a `distance_threshold` in `info` is one for descriptors of that many views."""
         path = Path(path)
+        info = {"yaw_views": self.yaw_views, **(info or {})}
         with atomic_write(path) as f:
             torch.save(self.network.state_dict(), f)
         atomic_write_text(path.with_name(path.name + ".json"), json.dumps(self.sidecar(info), indent=1))

@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from lpr_core.geometry import yaw_matrix
 from lpr_core.preprocess import PreparedScan
 from lpr_core.typed import from_values
 
@@ -66,9 +67,7 @@ def augment(scan: PreparedScan, config: AugmentConfig, rng: np.random.Generator)
     if config.translation_sigma > 0:
         points += (rng.normal(0, config.translation_sigma, (1, 3)) * unit).astype(np.float32)
     if config.rotation_deg > 0:
-        yaw = np.radians(rng.uniform(-config.rotation_deg, config.rotation_deg))
-        c, s = np.cos(yaw), np.sin(yaw)
-        points = points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32).T
+        points = points @ yaw_matrix(np.radians(rng.uniform(-config.rotation_deg, config.rotation_deg))).T
     if config.flips:
         flip = np.where(rng.random(2) < 0.5, -1.0, 1.0).astype(np.float32)
         points[:, :2] *= flip

@@ -237,7 +237,6 @@ def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig
                      "config": _jsonable(asdict(config))},
         "metrics": validation,
         "untrained_metrics": untrained,
-        "yaw_views": model.yaw_views,  # the descriptors validated (and the threshold calibrated) are of this many views
     }
     threshold = validation.get("val_threshold", float("nan"))
     if np.isfinite(threshold) and threshold > 0:

@@ -17,9 +17,6 @@ import resource
 import subprocess
 import sys
 import time
-from typing import Any
-
-import numpy as np
 
 from lpr_core.timing import Timing
 from lpr_ros.benchmarks import BenchOptions, BenchRow, real_data_dir
@@ -46,14 +43,6 @@ def _scan(needs_camera: bool):  # -> (Scan, str)
     return simulate_drive(SimConfig(scans=1, camera=needs_camera, trajectory="loop")).frame(0).scan, "simulated HDL-64"
 
 
-def views(model: Any, prepared: Any) -> list:
-    """The scans a learned model's network takes for one descriptor: the scan turned yaw_views times."""
-    from lpr_core.preprocess import turned_about_sensor
-
-    return [prepared] if model.yaw_views == 1 else \
-        [turned_about_sensor(prepared, 2 * np.pi * k / model.yaw_views) for k in range(model.yaw_views)]
-
-
 def measure(model_name: str, repeat: int) -> dict:
     """Time one model in this process (called in a fresh subprocess by run())."""
     import torch
@@ -74,7 +63,7 @@ def measure(model_name: str, repeat: int) -> dict:
             t0 = time.perf_counter()
             prepared = model.prepare(scan)
             t1 = time.perf_counter()
-            inputs = model.to_tensors(views(model, prepared))  # the config's yaw_views: that many scans a descriptor
+            inputs = model.to_tensors(model.views_of([prepared]))  # the config's yaw_views: that many scans a descriptor
             t2 = time.perf_counter()
             model.embed(inputs)
             t3 = time.perf_counter()
