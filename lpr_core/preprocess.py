@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 
 from lpr_core.errors import ConfigError
+from lpr_core.geometry import yaw_matrix
 from lpr_core.scan import CameraFrame, Scan
 from lpr_core.typed import from_values
 
@@ -88,8 +89,6 @@ def turned_about_sensor(scan: PreparedScan, yaw: float) -> PreparedScan:
     """The prepared scan as the sensor would see it turned by -yaw at the same place: its points turned by yaw
     (radians) about the sensor's vertical axis, in the prepared units (about the sensor, not the centroid that
     normalisation centres on). Camera frames do not turn with it: camera models never take turned scans."""
-    from lpr_core.geometry import yaw_matrix
-
     R = yaw_matrix(yaw)
     offset = np.zeros(3, np.float32) if scan.offset is None else np.asarray(scan.offset, np.float32)
     shift = (R @ offset - offset) / np.float32(scan.scale)  # (R (p s + o) - o) / s = R p + (R o - o) / s

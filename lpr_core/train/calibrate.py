@@ -35,7 +35,7 @@ def calibrate(config: TrainConfig, checkpoint: str, yaw_views: list[int], *, par
     if path is None:
         raise ConfigError("lpr calibrate needs trained weights, not checkpoint none")
     sidecar_path = Path(path + ".json")
-    sidecar = read_sidecar(path)  # refuses a missing or corrupt sidecar before any work
+    read_sidecar(path)  # refuses a missing or corrupt sidecar before any work
     sequences = open_datasets(list(config.validation), options=config.source_options(validation=True))
     results: dict[int, dict[str, float]] = {}
     for views in yaw_views:
