@@ -34,6 +34,7 @@ class DetectionScores:
     relocalized: int = 0  # keyframes of a later session with a true loop into an earlier one
     later_session_keyframes: int = 0
     seconds_per_scan: list[float] = field(default_factory=list)
+    threshold: float = 0.0  # the descriptor distance threshold the detector ran with (configured or calibrated)
 
     @property
     def precision(self) -> float:
@@ -44,8 +45,9 @@ class DetectionScores:
         ms = np.median(self.seconds_per_scan) * 1e3 if self.seconds_per_scan else float("nan")
         reloc = (f", {self.relocalized} of {self.later_session_keyframes} later-session keyframes relocalized"
                  if self.later_session_keyframes else "")
+        precision = "-" if np.isnan(self.precision) else f"{self.precision:.3f}"
         return (f"{self.true_loops} true / {self.false_loops} false loops ({self.ignored} in the band), precision "
-                f"{self.precision:.3f}; verification rejected {self.rejected_true} true and {self.rejected_false} false "
+                f"{precision}; verification rejected {self.rejected_true} true and {self.rejected_false} false "
                 f"candidates; {self.queries} keyframes, {ms:.1f} ms/scan median{reloc}")
 
 
@@ -74,7 +76,7 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
     detector = LoopClosureDetector(config)
     positions: dict[int, np.ndarray] = {}  # keyframe id -> position (in the shared frame of the sequences' group)
     session_of: dict[int, int] = {}
-    scores = DetectionScores()
+    scores = DetectionScores(threshold=detector.threshold)
     judged: list[LoopCandidate] = []
     for n, sequence in enumerate(sequences):
         if n and sessions:

@@ -1,4 +1,4 @@
-"""`lpr detect DATA... [--params FILE] [--model NAME] [-p NAME=VALUE ...] [--sessions] [--out FILE.csv]`.
+"""`lpr detect DATA... [--params FILE] [--model NAME] [-p NAME=VALUE ...] [--sessions] [--data-option S.N=V] [--out FILE.csv]`.
 
 The node's detector (descriptor candidates + ICP verification, the node's defaults) over pose-labelled data
 (npz sequences, KITTI sequence folders, PCD folders with poses, sim:SEED specs, bags), with each scan's pose as
@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(--drift), or none (default %(default)s)")
     parser.add_argument("--drift", type=float, default=0.02,
                         help="drifted odometry: scale error and yaw bias (default %(default)s)")
+    parser.add_argument("--data-option", action="append", default=[], metavar="SOURCE.NAME=VALUE",
+                        help="a data source option, as lpr eval takes it: e.g. sim.scans=300 (value read as YAML)")
     parser.add_argument("--out", help="CSV of every judged candidate (as lpr replay writes it)")
 
 
@@ -34,20 +36,23 @@ def run(args: argparse.Namespace) -> int:
     from lpr_core.config import load_detector_config
     from lpr_core.datasets.base import open_dataset
     from lpr_core.eval.detection import detect_sequences
+    from lpr_ros.commands.eval import data_options
     from lpr_ros.replay import write_candidates_csv
 
     config = load_detector_config(args.params, args.model, args.param)
+    options = data_options(args.data_option)
     sequences = []
     for spec in args.data:
         if args.split:
-            halves = [open_dataset(spec, options={"npz_sequence": {"split": half}}) for half in ("first", "second")]
+            halves = [open_dataset(spec, options={**options, "npz_sequence": {**options.get("npz_sequence", {}), "split": half}})
+                      for half in ("first", "second")]
             sequences += [s for half in halves for s in half]
         else:
-            sequences += open_dataset(spec)
+            sequences += open_dataset(spec, options=options)
     scores, judged = detect_sequences(config, sequences, sessions=args.sessions or args.split, odometry=args.odometry,
                                       drift=args.drift)
     names = ", ".join(s.name for s in sequences)
-    print(f"{config.model} (verification {config.verification}, threshold {config.distance_threshold:g}, odometry "
+    print(f"{config.model} (verification {config.verification}, threshold {scores.threshold:.4g}, odometry "
           f"{args.odometry}{f' {args.drift:g}' if args.odometry == 'drifted' else ''}) on {names}:")
     print(scores.text())
     if args.out:

@@ -1,0 +1,51 @@
+"""`lpr detect`: the node's detector over a pose-labelled drive, scored against its poses, as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+LPR = str(Path(sys.executable).parent / "lpr")
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+LOOP = ["sim:0:vlp16:loop", "--data-option", "sim.scans=100", "--data-option", "sim.spacing=2.0",
+        "--data-option", "sim.camera=false", "-p", "exclusion_window_s=5", "-p", "max_loop_rate_hz=0"]
+
+
+def lpr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([LPR, "detect", *args], capture_output=True, text=True, timeout=900)
+
+
+def _loops(stdout: str) -> tuple[int, int]:
+    found = re.search(r"(\d+) true / (\d+) false loops", stdout)
+    assert found, stdout
+    return int(found[1]), int(found[2])
+
+
+def test_scan_context_closes_the_simulated_loop_without_false_loops_and_names_its_threshold(tmp_path: Path) -> None:
+    out = tmp_path / "judged.csv"
+    run = lpr(*LOOP, "--odometry", "drifted", "--out", str(out))
+    assert run.returncode == 0, run.stderr
+    true, false = _loops(run.stdout)
+    assert true > 0 and false == 0, run.stdout
+    assert "threshold 0.13," in run.stdout  # config/scan_context.yaml's distance_threshold
+    assert out.exists() and len(out.read_text().splitlines()) > true  # header + every judged candidate
+
+
+@pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
+def test_a_learned_model_reports_the_threshold_calibrated_in_its_checkpoint() -> None:
+    calibrated = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())["distance_threshold"]
+    run = lpr(*LOOP, "--model", "fgf_net")
+    assert run.returncode == 0, run.stderr
+    assert f"threshold {calibrated:.4g}," in run.stdout  # what the detector ran with, not the config's 0 (= calibrated)
+    _loops(run.stdout)
+
+
+def test_a_bad_data_option_is_refused_naming_it() -> None:
+    run = lpr("sim:0:vlp16:loop", "--data-option", "nosuch.scans=3")
+    assert run.returncode == 2
+    assert "--data-option 'nosuch.scans'" in run.stderr
