@@ -32,6 +32,8 @@ def test_scan_context_closes_the_simulated_loop_without_false_loops_and_names_it
     assert run.returncode == 0, run.stderr
     true, false = _loops(run.stdout)
     assert true > 0 and false == 0, run.stdout
+    found, revisits = map(int, re.search(r"(\d+) of (\d+) revisiting keyframes found", run.stdout).groups())
+    assert 0 < found <= revisits, run.stdout
     assert "threshold 0.13," in run.stdout  # config/scan_context.yaml's distance_threshold
     assert out.exists() and len(out.read_text().splitlines()) > true  # header + every judged candidate
 

@@ -31,6 +31,8 @@ class DetectionScores:
     rejected_true: int = 0  # candidates verification rejected whose match was true
     rejected_false: int = 0  # ... whose match was false
     queries: int = 0  # keyframes processed
+    revisits: int = 0  # keyframes with an earlier keyframe (older than the exclusion window) within tp_m
+    found_revisits: int = 0  # of those, how many got a true loop
     relocalized: int = 0  # keyframes of a later session with a true loop into an earlier one
     later_session_keyframes: int = 0
     seconds_per_scan: list[float] = field(default_factory=list)
@@ -47,8 +49,9 @@ class DetectionScores:
                  if self.later_session_keyframes else "")
         precision = "-" if np.isnan(self.precision) else f"{self.precision:.3f}"
         return (f"{self.true_loops} true / {self.false_loops} false loops ({self.ignored} in the band), precision "
-                f"{precision}; verification rejected {self.rejected_true} true and {self.rejected_false} false "
-                f"candidates; {self.queries} keyframes, {ms:.1f} ms/scan median{reloc}")
+                f"{precision}; {self.found_revisits} of {self.revisits} revisiting keyframes found; verification "
+                f"rejected {self.rejected_true} true and {self.rejected_false} false candidates; {self.queries} keyframes, "
+                f"{ms:.1f} ms/scan median{reloc}")
 
 
 def drifted_poses(poses: np.ndarray, fraction: float) -> np.ndarray:
@@ -75,6 +78,7 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
     sequences' poses. odometry: "poses" (the poses themselves), "drifted" (drifted_poses(poses, drift)) or "none"."""
     detector = LoopClosureDetector(config)
     positions: dict[int, np.ndarray] = {}  # keyframe id -> position (in the shared frame of the sequences' group)
+    stamps: dict[int, int] = {}  # keyframe id -> stamp (ns)
     session_of: dict[int, int] = {}
     scores = DetectionScores(threshold=detector.threshold)
     judged: list[LoopCandidate] = []
@@ -92,7 +96,11 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
             if result.keyframe_id is None:
                 continue
             scores.queries += 1
-            positions[result.keyframe_id] = sequence.positions[i]
+            revisit = any(stamp < scan.stamp_ns - config.exclusion_window_s * 1e9
+                          and np.linalg.norm(positions[k] - sequence.positions[i]) <= tp_m for k, stamp in stamps.items())
+            positions[result.keyframe_id], stamps[result.keyframe_id] = sequence.positions[i], scan.stamp_ns
+            scores.revisits += revisit
+            found = False
             session_of[result.keyframe_id] = detector.database.session
             later = sessions and n > 0
             scores.later_session_keyframes += later
@@ -105,9 +113,11 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
                     scores.false_loops += false
                     scores.ignored += not (true or false)
                     relocalized |= true and later and session_of[c.match_id] < session_of[c.query_id]
+                    found |= true
                 elif np.isfinite(c.fitness):  # judged by verification (not merely ranked below the accepted one)
                     scores.rejected_true += true
                     scores.rejected_false += false
                 judged.append(c)
             scores.relocalized += relocalized
+            scores.found_revisits += found and revisit
     return scores, judged
