@@ -13,12 +13,12 @@
     distance_threshold: 0.0         # L2 between L2-normalised descriptors, in [0, 2]; 0: the checkpoint's calibrated one
     candidate_threshold: 0.0           # with verification: candidates up to this go to ICP (0: distance_threshold)
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
-    top_k: 1                        # loop candidates published per query scan
+    top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
     yaw_views: 2                    # [C] the descriptor summed over the scan turned 0 and 180 deg: reverse revisits match
                                     # (validation recall@1 0.565 -> 0.595, F1max 0.349 -> 0.390) on world 901; 2 network passes a scan
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
-    keyframe_distance_m: 0.0        # with odometry: keyframe after this much travel (0: every_n rule)
-    keyframe_rotation_deg: 0.0      # ... or this much rotation (0: off)
+    keyframe_distance_m: 1.0        # with odometry: a keyframe after this much travel (LIO-SAM, hdl_graph_slam: 1-2 m) ...
+    keyframe_rotation_deg: 10.0     # ... or this much rotation
     min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
     odometry_drift: 0.05            # with odometry: a loop may move a keyframe this fraction of the distance driven ...
     odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)

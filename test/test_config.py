@@ -78,3 +78,22 @@ def test_a_params_file_without_ros__parameters_is_refused(tmp_path):
     bad.write_text("model: scan_context\n")
     with pytest.raises(ConfigError, match="ros__parameters"):
         read_params_file(bad)
+
+
+NODE_POLICY = ("keyframe_every_n", "keyframe_distance_m", "keyframe_rotation_deg", "exclusion_window_s", "top_k",
+               "verification", "max_loop_rate_hz", "odometry_drift", "odometry_slack_m", "min_points")
+
+
+def test_every_models_config_keeps_the_same_node_policy_so_models_differ_only_in_descriptors():
+    """Keyframes, exclusion window, candidates, verification and the drift check do not depend on the descriptor:
+    a learned model's config once made every scan a keyframe (0 m / 0 deg) where Scan Context's keyframes are 1 m /
+    10 deg apart, so the same drive gave its database 2.6x the keyframes."""
+    reference = load_detector_config(REPO / "config" / "scan_context.yaml")
+    files = sorted((REPO / "config").glob("*.yaml"))
+    assert len(files) >= 6
+    for path in files:
+        config = load_detector_config(path)
+        differing = {name: getattr(config, name) for name in NODE_POLICY if getattr(config, name) != getattr(reference, name)}
+        assert not differing, f"{path.name}: {differing} (scan_context.yaml: {[getattr(reference, n) for n in differing]})"
+        assert config.verification_config() == reference.verification_config(), path.name  # the ICP acceptance
+    assert reference.keyframe_distance_m == 1.0 and reference.keyframe_rotation_deg == 10.0 and reference.top_k == 3
