@@ -18,7 +18,7 @@ steps_per_epoch: 60                # a checkpoint and a validation every 60 step
 lr: 0.001                         # [R] MinkLoc3Dv2: Adam 1e-3, weight decay 1e-4
 weight_decay: 0.0001
 time_budget_min: 60
-patience: 4                       # stop four validated epochs after the best (at 2 the run stopped at epoch 6, best 4)
+patience: 2                       # stop two validated epochs after the best (resumed with 4, epochs 7-8 reached 0.75 / 0.698 and 0.815 / 0.732 at the 60-min budget: epoch 4 stays best)
 validation_window_s: 10.0
 loss: {name: truncated_smooth_ap, tau: 0.01, positives_per_query: 4}   # [P, R MinkLoc3Dv2]
 augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
