@@ -51,3 +51,14 @@ def test_a_bad_data_option_is_refused_naming_it() -> None:
     run = lpr("sim:0:vlp16:loop", "--data-option", "nosuch.scans=3")
     assert run.returncode == 2
     assert "--data-option 'nosuch.scans'" in run.stderr
+
+
+@pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
+def test_a_learned_model_with_the_node_defaults_closes_real_loops_without_false_ones(real_data: Path) -> None:
+    """A real Livox recording with a drifting odometry: the threshold calibrated on simulated drives alone found none
+    of its revisits (the descriptor distances of a real sensor are larger); ICP decides instead."""
+    hku = real_data / "sequences" / "hku_mb.npz"
+    run = lpr(str(hku), "--model", "fgf_net", "--odometry", "drifted", "-p", "max_loop_rate_hz=0")
+    assert run.returncode == 0, run.stderr
+    true, false = _loops(run.stdout)
+    assert true >= 5 and false == 0, run.stdout
