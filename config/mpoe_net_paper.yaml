@@ -12,7 +12,7 @@
     distance_threshold: 0.0         # L2 between L2-normalised descriptors, in [0, 2]; 0: the checkpoint's calibrated one
     candidate_threshold: 2.0        # with verification: candidates up to this go to ICP (0: distance_threshold). 2 = any
                                     # (L2 of unit descriptors): thresholds calibrated on simulated drives do not carry to
-                                    # real sensors (hku_mb's F1max thresholds are 2-9x larger; with the calibrated ones the
+                                    # real sensors (hku_mb's F1max thresholds are 2-12x larger; with the calibrated ones the
                                     # node found 0 of its 12 revisiting keyframes, with 2 it found 10), so the descriptor
                                     # ranks the top_k candidates and ICP decides
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match

@@ -34,7 +34,7 @@ def test_scan_context_closes_the_simulated_loop_without_false_loops_and_names_it
     assert true > 0 and false == 0, run.stdout
     found, revisits = map(int, re.search(r"(\d+) of (\d+) revisiting keyframes found", run.stdout).groups())
     assert 0 < found <= revisits, run.stdout
-    assert "threshold 0.13," in run.stdout  # config/scan_context.yaml's distance_threshold
+    assert "threshold 0.13, candidates up to 0.2," in run.stdout  # config/scan_context.yaml's thresholds
     assert out.exists() and len(out.read_text().splitlines()) > true  # header + every judged candidate
 
 
@@ -43,7 +43,9 @@ def test_a_learned_model_reports_the_threshold_calibrated_in_its_checkpoint() ->
     calibrated = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())["distance_threshold"]
     run = lpr(*LOOP, "--model", "fgf_net")
     assert run.returncode == 0, run.stderr
-    assert f"threshold {calibrated:.4g}," in run.stdout  # what the detector ran with, not the config's 0 (= calibrated)
+    # what the detector ran with, not the config's 0 (= calibrated); with ICP the top_k candidates go to it whatever
+    # their distance (config/fgf_net.yaml's candidate_threshold 2.0)
+    assert f"threshold {calibrated:.4g}, candidates up to 2," in run.stdout
     _loops(run.stdout)
 
 

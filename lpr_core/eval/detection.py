@@ -37,6 +37,7 @@ class DetectionScores:
     later_session_keyframes: int = 0
     seconds_per_scan: list[float] = field(default_factory=list)
     threshold: float = 0.0  # the descriptor distance threshold the detector ran with (configured or calibrated)
+    candidate_threshold: float = 0.0  # candidates up to this distance went to verification (= threshold without)
 
     @property
     def precision(self) -> float:
@@ -80,7 +81,7 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
     positions: dict[int, np.ndarray] = {}  # keyframe id -> position (in the shared frame of the sequences' group)
     stamps: dict[int, int] = {}  # keyframe id -> stamp (ns)
     session_of: dict[int, int] = {}
-    scores = DetectionScores(threshold=detector.threshold)
+    scores = DetectionScores(threshold=detector.threshold, candidate_threshold=detector.candidate_threshold)
     judged: list[LoopCandidate] = []
     for n, sequence in enumerate(sequences):
         if n and sessions:

@@ -52,7 +52,9 @@ def run(args: argparse.Namespace) -> int:
     scores, judged = detect_sequences(config, sequences, sessions=args.sessions or args.split, odometry=args.odometry,
                                       drift=args.drift)
     names = ", ".join(s.name for s in sequences)
-    print(f"{config.model} (verification {config.verification}, threshold {scores.threshold:.4g}, odometry "
+    candidates = (f", candidates up to {scores.candidate_threshold:.4g}" if scores.candidate_threshold > scores.threshold
+                  else "")
+    print(f"{config.model} (verification {config.verification}, threshold {scores.threshold:.4g}{candidates}, odometry "
           f"{args.odometry}{f' {args.drift:g}' if args.odometry == 'drifted' else ''}) on {names}:")
     print(scores.text())
     if args.out:
