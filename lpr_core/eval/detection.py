@@ -19,6 +19,7 @@ import numpy as np
 from lpr_core.config import DetectorConfig
 from lpr_core.datasets.base import PlaceSequence
 from lpr_core.detector import LoopClosureDetector
+from lpr_core.evaluation import LoopProtocol, revisit_mask
 from lpr_core.loops import LoopCandidate
 from lpr_core.queueing import PoseBuffer
 
@@ -79,7 +80,9 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
     sequences' poses. odometry: "poses" (the poses themselves), "drifted" (drifted_poses(poses, drift)) or "none"."""
     detector = LoopClosureDetector(config)
     positions: dict[int, np.ndarray] = {}  # keyframe id -> position (in the shared frame of the sequences' group)
-    stamps: dict[int, int] = {}  # keyframe id -> stamp (ns)
+    keyframe_stamps: list[int] = []  # each keyframe's stamp, position and whether it got a true loop, in order
+    keyframe_positions: list[np.ndarray] = []
+    keyframe_found: list[bool] = []
     session_of: dict[int, int] = {}
     scores = DetectionScores(threshold=detector.threshold, candidate_threshold=detector.candidate_threshold)
     judged: list[LoopCandidate] = []
@@ -97,10 +100,7 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
             if result.keyframe_id is None:
                 continue
             scores.queries += 1
-            revisit = any(stamp < scan.stamp_ns - config.exclusion_window_s * 1e9
-                          and np.linalg.norm(positions[k] - sequence.positions[i]) <= tp_m for k, stamp in stamps.items())
-            positions[result.keyframe_id], stamps[result.keyframe_id] = sequence.positions[i], scan.stamp_ns
-            scores.revisits += revisit
+            positions[result.keyframe_id] = sequence.positions[i]
             found = False
             session_of[result.keyframe_id] = detector.database.session
             later = sessions and n > 0
@@ -120,5 +120,11 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
                     scores.rejected_false += false
                 judged.append(c)
             scores.relocalized += relocalized
-            scores.found_revisits += found and revisit
+            keyframe_stamps.append(scan.stamp_ns)
+            keyframe_positions.append(sequence.positions[i])
+            keyframe_found.append(found)
+    if keyframe_stamps:  # revisits by the protocol lpr replay scores with: an older keyframe within tp_m
+        revisit = revisit_mask(np.array(keyframe_positions), np.array(keyframe_stamps),
+                               LoopProtocol(config.exclusion_window_s, tp_m, fp_m))
+        scores.revisits, scores.found_revisits = int(revisit.sum()), int((revisit & np.array(keyframe_found)).sum())
     return scores, judged
