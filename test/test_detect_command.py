@@ -57,8 +57,9 @@ def test_a_bad_data_option_is_refused_naming_it() -> None:
 
 @pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
 def test_a_learned_model_with_the_node_defaults_closes_real_loops_without_false_ones(real_data: Path) -> None:
-    """A real Livox recording with a drifting odometry: the threshold calibrated on simulated drives alone found none
-    of its revisits (the descriptor distances of a real sensor are larger); ICP decides instead."""
+    """A real Livox recording with a drifting odometry: the descriptor distances of a real sensor are larger than the
+    thresholds calibrated on simulated drives (with those alone GCP-Net, MPOE-Net and PTNet-PLT found none of its
+    revisits); the top_k candidates go to ICP, which decides."""
     hku = real_data / "sequences" / "hku_mb.npz"
     run = lpr(str(hku), "--model", "fgf_net", "--odometry", "drifted", "-p", "max_loop_rate_hz=0")
     assert run.returncode == 0, run.stderr
