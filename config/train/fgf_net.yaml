@@ -3,9 +3,14 @@
 # randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
 model: fgf_net
 data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:104:os128", "sim:105:vlp16",
-       "sim:106:hdl64", "sim:107:os128", "sim:108:vlp16", "sim:109:hdl64", "sim:110:os128", "sim:111:vlp16"]
-                                  # twelve worlds of 300 scans, as MPOE-Net (four of 500 before one-drive batches)
-validation: ["sim:901:hdl64"]     # held out: another world, never trained on (lpr eval reports on sim:900)
+       "sim:106:hdl64", "sim:107:os128", "sim:108:vlp16", "sim:109:hdl64", "sim:110:os128", "sim:111:vlp16",
+       "sim:112:hdl64:loop", "sim:113:vlp16:figure8", "sim:114:os128:loop", "sim:115:hdl64:figure8",
+       "sim:116:vlp16:loop", "sim:117:os128:figure8", "sim:118:hdl64:reverse", "sim:119:os128:reverse",
+       "sim:120:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/00/poses.txt", "sim:121:vlp16:kitti:../shared/data/real/kitti_odometry/sequences/02/poses.txt",
+       "sim:122:os128:kitti:../shared/data/real/kitti_odometry/sequences/05/poses.txt", "sim:123:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/06/poses.txt"]
+                                  # 24 drives of 300 scans: tours, loops, figure-eights, out-and-back, KITTI paths
+                                  # (08's is held out for lpr eval); twelve tours before
+validation: ["sim:901:hdl64", "sim:904:os128:loop"]   # held out: two worlds and two sensors, never trained on
 sim: {scans: 300, camera: false, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
 positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
@@ -18,7 +23,7 @@ steps_per_epoch: 60                # a checkpoint and a validation every 60 step
 lr: 0.001                         # [R] MinkLoc3Dv2: Adam 1e-3, weight decay 1e-4
 weight_decay: 0.0001
 time_budget_min: 60
-patience: 2                       # stop two validated epochs after the best (resumed with 4, epochs 7-8 reached 0.75 / 0.698 and 0.815 / 0.732 at the 60-min budget: epoch 4 stays best)
+patience: 3                       # stop three validated epochs after the best
 validation_window_s: 10.0
 loss: {name: truncated_smooth_ap, tau: 0.01, positives_per_query: 4}   # [P, R MinkLoc3Dv2]
 augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
