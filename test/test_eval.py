@@ -54,7 +54,7 @@ def test_kitti_frames_scan_context_and_histogram_find_consecutive_frames(real_da
     table = (tmp_path / "out" / "results.md").read_text()
     for method in (REFERENCE, HISTOGRAM, MAP_CLOSURES):
         assert f"| {method} | {label} |" in table
-    assert "| scan_context | sequences | — | — | — | 1.000 | 1.000 |" in table  # F1max, R@1, R@1 reverse: no revisits
+    assert "| scan_context | sequences | — | — | — | — | 1.000 | 1.000 |" in table  # F1max, R@1, reverse, separation: none
     stored = json.loads((tmp_path / "out" / "results.json").read_text())
     assert {f["method"] for f in stored["figures"]} == {REFERENCE, HISTOGRAM, MAP_CLOSURES}
     assert any(p.name.startswith("recall_at_n_") and p.stat().st_size > 1000 for p in written)
@@ -206,3 +206,28 @@ def test_revisits_driven_the_other_way_are_scored_on_their_own() -> None:
     assert loop_closure_pr(place, positions, stamps_ns, exclusion_window_s=5.0).reverse_recall_at_1 is None
     same_way = loop_closure_pr(place, positions, stamps_ns, exclusion_window_s=5.0, yaw=np.zeros_like(x))
     assert same_way.reverse_revisits == 0 and same_way.reverse_recall_at_1 is None
+
+
+def test_separation_says_whether_a_distance_threshold_can_tell_true_from_false_matches() -> None:
+    """Out and back along one street, then along a new street 200 m away: the way back has true top-1 matches, the
+    new street only false ones. A descriptor that knows places separates them; one that sees the new street as the old
+    one, and the way back a little off, puts the false matches nearer (the real hku_mb sequence does that)."""
+    from lpr_core.eval.metrics import loop_closure_pr, top1_separation
+
+    assert top1_separation(np.array([0.1, 0.2]), np.array([0.3, 0.4])) == 1.0
+    assert top1_separation(np.array([0.3, 0.4]), np.array([0.1, 0.2])) == 0.0
+    assert top1_separation(np.array([0.2]), np.array([0.2])) == 0.5
+    assert top1_separation(np.array([]), np.array([0.2])) is None
+    out = np.arange(0.0, 100.0, 2.0)
+    x = np.concatenate([out, out[::-1], out])
+    y = np.concatenate([np.zeros(2 * len(out)), np.full(len(out), 200.0)])
+    positions = np.stack([x, y, np.zeros_like(x)], axis=1)
+    stamps_ns = (np.arange(len(x)) * 1e9).astype(np.int64)
+    place = positions[:, :2] / 10.0
+    knows = loop_closure_pr(place, positions, stamps_ns, exclusion_window_s=5.0)
+    confused = place.copy()
+    confused[:, 1] = 0.0  # the new street looks like the old one ...
+    confused[len(out):2 * len(out), 1] = 1.0  # ... and the way back a little off
+    fooled = loop_closure_pr(confused, positions, stamps_ns, exclusion_window_s=5.0)
+    assert knows.recall_at_1 == fooled.recall_at_1 == 1.0
+    assert knows.separation == 1.0 and fooled.separation == 0.0

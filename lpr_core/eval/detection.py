@@ -37,6 +37,7 @@ class DetectionScores:
     relocalized: int = 0  # keyframes of a later session with a true loop into an earlier one
     later_session_keyframes: int = 0
     seconds_per_scan: list[float] = field(default_factory=list)
+    seconds_per_keyframe: list[float] = field(default_factory=list)  # the scans that became keyframes (query + ICP)
     threshold: float = 0.0  # the descriptor distance threshold the detector ran with (configured or calibrated)
     candidate_threshold: float = 0.0  # candidates up to this distance went to verification (= threshold without)
 
@@ -47,13 +48,15 @@ class DetectionScores:
 
     def text(self) -> str:
         ms = np.median(self.seconds_per_scan) * 1e3 if self.seconds_per_scan else float("nan")
+        key = np.array(self.seconds_per_keyframe or [np.nan]) * 1e3
         reloc = (f", {self.relocalized} of {self.later_session_keyframes} later-session keyframes relocalized"
                  if self.later_session_keyframes else "")
         precision = "-" if np.isnan(self.precision) else f"{self.precision:.3f}"
         return (f"{self.true_loops} true / {self.false_loops} false loops ({self.ignored} in the band), precision "
                 f"{precision}; {self.found_revisits} of {self.revisits} revisiting keyframes found; verification "
                 f"rejected {self.rejected_true} true and {self.rejected_false} false candidates; {self.queries} keyframes, "
-                f"{ms:.1f} ms/scan median{reloc}")
+                f"{ms:.1f} ms/scan median, per keyframe {np.median(key):.1f} ms median and {np.percentile(key, 90):.1f} "
+                f"ms p90{reloc}")
 
 
 def drifted_poses(poses: np.ndarray, fraction: float) -> np.ndarray:
@@ -99,6 +102,7 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
             scores.seconds_per_scan.append(time.perf_counter() - t0)
             if result.keyframe_id is None:
                 continue
+            scores.seconds_per_keyframe.append(scores.seconds_per_scan[-1])
             scores.queries += 1
             positions[result.keyframe_id] = sequence.positions[i]
             found = False

@@ -72,6 +72,8 @@ class LoopClosureResult:
     recall_at_1: float  # of those, how many have a true top-1 match (at any threshold)
     reverse_revisits: int = 0  # revisits driven the other way (> 90 degrees from the nearest earlier visit); needs yaw
     reverse_recall_at_1: float | None = None  # of those, how many have a true top-1 match (None: none, or no yaw)
+    separation: float | None = None  # P(a true top-1 is nearer than a false one): 1 a threshold separates them, 0.5
+    # chance, below 0.5 the false matches are the nearer ones (None: no true or no false top-1)
 
 
 def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: np.ndarray, exclusion_window_s: float = 30.0,
@@ -103,6 +105,7 @@ def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: n
     gap = np.full(n, np.inf)
     gap[has] = np.linalg.norm(positions[has] - positions[best_j[has]], axis=1)
     true_match, false_match = has & (gap <= tp_m), has & (gap > fp_m)
+    separation = top1_separation(best_d[true_match], best_d[false_match])
     thresholds = np.unique(best_d[has]) if has.any() else np.zeros(0)
     precision, recall = [], []
     for t in thresholds:
@@ -116,4 +119,16 @@ def loop_closure_pr(descriptors: np.ndarray, positions: np.ndarray, stamps_ns: n
     return LoopClosureResult(p, r, thresholds, float(f1[best]) if best >= 0 else 0.0,
                              float(thresholds[best]) if best >= 0 else float("nan"), int(revisit.sum()),
                              float((true_match & revisit).sum() / max(int(revisit.sum()), 1)), int(reverse.sum()),
-                             float((true_match & reverse & (best_d < no_match)).sum() / reverse.sum()) if reverse.any() else None)
+                             float((true_match & reverse & (best_d < no_match)).sum() / reverse.sum()) if reverse.any() else None,
+                             separation)
+
+
+def top1_separation(true_d: np.ndarray, false_d: np.ndarray) -> float | None:
+    """The probability that a true top-1 match lies nearer than a false one (ties count half; the ROC AUC of the
+    distance as a loop detector): how well any distance threshold can tell them apart."""
+    if len(true_d) == 0 or len(false_d) == 0:
+        return None
+    false_sorted = np.sort(false_d)
+    above = len(false_sorted) - np.searchsorted(false_sorted, true_d, side="right")
+    ties = np.searchsorted(false_sorted, true_d, side="right") - np.searchsorted(false_sorted, true_d, side="left")
+    return float((above + 0.5 * ties).sum() / (len(true_d) * len(false_d)))

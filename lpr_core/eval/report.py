@@ -10,7 +10,7 @@ from pathlib import Path
 from lpr_core.eval.runner import EvalResults, Figures, describe_short
 from lpr_core.files import atomic_write, atomic_write_text
 
-COLUMNS = ("method", "dataset", "F1max", "R@1", "R@1 reverse", "AR@1", "AR@1%", "ms/scan", "note")
+COLUMNS = ("method", "dataset", "F1max", "R@1", "R@1 reverse", "separation", "AR@1", "AR@1%", "ms/scan", "note")
 
 
 def _cell(value: float | None, digits: int = 3) -> str:
@@ -28,7 +28,9 @@ def markdown(results: EvalResults) -> str:
         f"Loop closure (LoGG3D-Net protocol): top-1 among scans older than {c.exclusion_window_s:g} s, true within "
         f"{c.tp_m:g} m, false beyond {c.fp_m:g} m; F1max and R@1 (share of revisits whose top-1 is true) are means over "
         "the sequences with revisits; R@1 reverse: the same for revisits driven the other way (more than 90 degrees from "
-        "the nearest earlier visit). Retrieval (PointNetVLAD protocol): true within "
+        "the nearest earlier visit); separation: the probability that a true top-1 match lies nearer than a false one "
+        "(1: a distance threshold separates them, 0.5: chance, below: the false ones are nearer). Retrieval (PointNetVLAD "
+        "protocol): true within "
         f"{c.retrieval_m:g} m; AR@1 and AR@1% over the queries with a true match. ms/scan: preprocessing + descriptor "
         "at batch 1 (median); MapClosures: KISS-ICP odometry, local maps and matching, per scan.",
         "",
@@ -40,7 +42,7 @@ def markdown(results: EvalResults) -> str:
         "|" + "---|" * len(COLUMNS),
     ]
     for f in results.figures:
-        row = (f.method, f.dataset, _cell(f.f1_max), _cell(f.recall_at_1), _cell(f.reverse_recall_at_1),
+        row = (f.method, f.dataset, _cell(f.f1_max), _cell(f.recall_at_1), _cell(f.reverse_recall_at_1), _cell(f.separation),
                _cell(f.ar1), _cell(f.ar1_percent),
                _cell(f.ms_per_scan, 1), f.note.replace("|", "/"))
         lines.append("| " + " | ".join(row) + " |")

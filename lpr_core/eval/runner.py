@@ -104,6 +104,7 @@ class Figures:
     f1_max: float | None = None
     recall_at_1: float | None = None
     reverse_recall_at_1: float | None = None  # R@1 of the revisits driven the other way (sequences that have them)
+    separation: float | None = None  # P(a true top-1 nearer than a false one), mean over the sequences (metrics)
     threshold: float | None = None  # the descriptor distance reaching F1max (first sequence with revisits)
     ar1: float | None = None
     ar1_percent: float | None = None
@@ -256,7 +257,7 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
     """Fill the loop-closure figures: means over the sequences that have revisits. `unreported`: the distance that
     marks a scan without a candidate (MapClosures); PR points at or beyond it are dropped, so such scans count as
     never reported (R@1 = the recall of the last point left, as for descriptors at their largest threshold)."""
-    scores, reverse = [], []
+    scores, reverse, separation = [], [], []
     for seq, d in zip(sequences, distances, strict=True):
         r = loop_closure_pr(np.zeros((len(seq), 1)), seq.positions, seq.stamps_ns, config.exclusion_window_s,
                             config.tp_m, config.fp_m, distance=d, yaw=np.array([pose_yaw(T) for T in seq.poses]),
@@ -273,7 +274,9 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
             recall_at_1 = float(recall[-1]) if len(recall) else 0.0
         figures.per_sequence[seq.name] = {"revisits": r.revisits, "f1_max": f1_max, "recall_at_1": recall_at_1,
                                           "threshold": threshold, "reverse_revisits": r.reverse_revisits,
-                                          "reverse_recall_at_1": r.reverse_recall_at_1}
+                                          "reverse_recall_at_1": r.reverse_recall_at_1, "separation": r.separation}
+        if r.separation is not None and unreported is None:
+            separation.append(r.separation)
         if r.reverse_recall_at_1 is not None:
             reverse.append(r.reverse_recall_at_1)
         if r.revisits:
@@ -285,6 +288,8 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
         figures.threshold = float(scores[0][2])
     if reverse:
         figures.reverse_recall_at_1 = float(np.mean(reverse))
+    if separation:
+        figures.separation = float(np.mean(separation))
 
 
 def retrieval(figures: Figures, dataset: Dataset, block: Any, config: EvalConfig) -> None:
