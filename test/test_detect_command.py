@@ -35,6 +35,8 @@ def test_scan_context_closes_the_simulated_loop_without_false_loops_and_names_it
     found, revisits = map(int, re.search(r"(\d+) of (\d+) revisiting keyframes found", run.stdout).groups())
     assert 0 < found <= revisits, run.stdout
     assert "threshold 0.13, candidates up to 0.2," in run.stdout  # config/scan_context.yaml's thresholds
+    per_keyframe = re.search(r"per keyframe ([\d.]+) ms median and ([\d.]+) ms p90", run.stdout)
+    assert per_keyframe and 0 < float(per_keyframe[1]) <= float(per_keyframe[2]), run.stdout
     assert out.exists() and len(out.read_text().splitlines()) > true  # header + every judged candidate
 
 
@@ -57,9 +59,9 @@ def test_a_bad_data_option_is_refused_naming_it() -> None:
 
 @pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
 def test_a_learned_model_with_the_node_defaults_closes_real_loops_without_false_ones(real_data: Path) -> None:
-    """A real Livox recording with a drifting odometry: the descriptor distances of a real sensor are larger than the
-    thresholds calibrated on simulated drives (with those alone GCP-Net, MPOE-Net and PTNet-PLT found none of its
-    revisits); the top_k candidates go to ICP, which decides."""
+    """A real Livox recording with a drifting odometry: its false top-1 matches lie nearer in descriptor space than its
+    true ones, so the thresholds calibrated on simulated drives tell them apart no better than chance (with those
+    alone GCP-Net, MPOE-Net and PTNet-PLT found none of its revisits); the top_k candidates go to ICP, which decides."""
     hku = real_data / "sequences" / "hku_mb.npz"
     run = lpr(str(hku), "--model", "fgf_net", "--odometry", "drifted", "-p", "max_loop_rate_hz=0")
     assert run.returncode == 0, run.stderr
