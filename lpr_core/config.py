@@ -60,6 +60,8 @@ class DetectorConfig:
     novelty_threshold: float = 0.0  # without odometry: a scan this close (descriptor distance) to the last keyframe is not one
     odometry_drift: float = 0.05  # with odometry: a loop may put two keyframes this fraction of the distance driven ...
     odometry_slack_m: float = 5.0  # ... plus this away from where odometry puts them (0 drift: no check)
+    loop_consistency: int = 0  # without odometry: a verified loop is published only when one of the N keyframes
+    # before it also had a verified loop, to a match within N keyframes of this one (0: off)
     preprocessing: PreprocessConfig = field(default_factory=PreprocessConfig)
     icp: dict[str, Any] = field(default_factory=dict)  # `icp.*`: lpr_core.verify.VerificationConfig fields
     model_params: dict[str, Any] = field(default_factory=dict)
@@ -119,6 +121,8 @@ class DetectorConfig:
             raise ConfigError(f"yaw_views {self.yaw_views} does not apply to model {self.model} ({why}): set yaw_views: 1")
         if self.num_threads < 1:
             raise ConfigError(f"num_threads must be >= 1 (got {self.num_threads})")
+        if self.loop_consistency < 0:
+            raise ConfigError(f"loop_consistency must be >= 0 (0: off; got {self.loop_consistency})")
         if self.camera_slop_s < 0:
             raise ConfigError(f"camera_slop_s must be >= 0 (got {self.camera_slop_s})")
         if min(self.max_loop_rate_hz, self.novelty_threshold, self.odometry_drift, self.odometry_slack_m) < 0:

@@ -105,6 +105,7 @@ class LoopClosureDetector:
         self._travelled: dict[int, float] = {}  # keyframe id -> odometry distance driven before it (this session)
         self._travelled_m = 0.0
         self._last_keyframe_pose: np.ndarray | None = None
+        self._verified_loops: list[tuple[int, int, int]] = []  # (keyframe id, match id, match session), recent ones
         self.use_database(database if database is not None else KeyframeDatabase(self.schema(), index=config.database_index))
 
     @classmethod
@@ -201,6 +202,8 @@ class LoopClosureDetector:
             result.candidates = [replace(c, accepted=False, reason=reason) for c in result.candidates]
         elif result.candidates and cloud is not None:
             result.candidates = self.verify(result.candidates, cloud, pose)
+        if pose is None and self.config.loop_consistency > 0:
+            result.candidates = self.consistent(result.candidates, keyframe_id)
         if any(c.accepted for c in result.candidates):
             self._last_loop_stamp_ns = scan.stamp_ns
         result.seconds["verify"] = time.perf_counter() - t3
@@ -224,6 +227,7 @@ class LoopClosureDetector:
         session = self.database.start_new_session()
         self.policy = KeyframePolicy(self.config)
         self._last_descriptor, self._last_loop_stamp_ns, self._last_keyframe_pose = None, None, None
+        self._verified_loops = []
         return (f"the clock jumped back from {previous * 1e-9:.3f} s to {stamp_ns * 1e-9:.3f} s: "
                 f"starting session {session} (earlier keyframes stay matchable across sessions)")
 
@@ -279,6 +283,24 @@ class LoopClosureDetector:
             if accepted:
                 break
         return judged
+
+    def consistent(self, candidates: list[LoopCandidate], keyframe_id: int) -> list[LoopCandidate]:
+        """Without odometry (no drift check): an accepted loop stays accepted only when one of the loop_consistency
+        keyframes before this one also had an accepted (or held) loop to a match within loop_consistency keyframes
+        of this one's, in the same session; otherwise it is held back, and it still counts for the next keyframe.
+        A revisit gives loops from several keyframes in a row to neighbouring matches; a false loop comes alone."""
+        accepted = next((c for c in candidates if c.accepted), None)
+        n = self.config.loop_consistency
+        recent = [loop for loop in self._verified_loops if keyframe_id - loop[0] <= n]
+        if accepted is None:
+            self._verified_loops = recent
+            return candidates
+        self._verified_loops = [*recent, (keyframe_id, accepted.match_id, accepted.match_session)]
+        if any(abs(match - accepted.match_id) <= n and session == accepted.match_session for _, match, session in recent):
+            return candidates
+        held = replace(accepted, accepted=False, reason=f"held: none of the {n} keyframes before had a loop within "
+                       f"{n} keyframes of this match (loop_consistency, without odometry)")
+        return [held if c is accepted else c for c in candidates]
 
     def _odometry_offset(self, candidate: LoopCandidate, pose: np.ndarray | None) -> tuple[np.ndarray, float] | None:
         """Where odometry puts the query keyframe in the match keyframe's frame (translation), and how far drift may

@@ -79,6 +79,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "candidate_threshold": (0.0, 100.0),
     "odometry_drift": (0.0, 1.0),
     "odometry_slack_m": (0.0, 1000.0),
+    "loop_consistency": (0, 100),
     "exclusion_window_s": (0.0, 86400.0),
     "top_k": (1, 100),
     "yaw_views": (1, 8),

@@ -81,7 +81,7 @@ def test_a_params_file_without_ros__parameters_is_refused(tmp_path):
 
 
 NODE_POLICY = ("keyframe_every_n", "keyframe_distance_m", "keyframe_rotation_deg", "exclusion_window_s", "top_k",
-               "verification", "max_loop_rate_hz", "odometry_drift", "odometry_slack_m", "min_points")
+               "verification", "max_loop_rate_hz", "odometry_drift", "odometry_slack_m", "loop_consistency", "min_points")
 
 
 def test_every_models_config_keeps_the_same_node_policy_so_models_differ_only_in_descriptors():

@@ -67,3 +67,14 @@ def test_a_learned_model_with_the_node_defaults_closes_real_loops_without_false_
     assert run.returncode == 0, run.stderr
     true, false = _loops(run.stdout)
     assert true >= 5 and false == 0, run.stdout
+
+
+def test_without_odometry_loop_consistency_holds_back_lone_false_loops(real_data: Path) -> None:
+    """The real Livox sequence without odometry (no drift check): with loop_consistency 2 a loop needs a loop of one
+    of the two keyframes before it, to a neighbouring match; lone false loops go, runs of true ones stay."""
+    hku = str(real_data / "sequences" / "hku_mb.npz")
+    off = _loops(lpr(hku, "--odometry", "none", "-p", "max_loop_rate_hz=0").stdout)
+    on = lpr(hku, "--odometry", "none", "-p", "max_loop_rate_hz=0", "-p", "loop_consistency=2")
+    assert on.returncode == 0, on.stderr
+    true, false = _loops(on.stdout)
+    assert false < off[1] and true > 0, (off, on.stdout)

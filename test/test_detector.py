@@ -58,6 +58,35 @@ def test_nothing_inside_the_exclusion_window_is_matched(real_data):
     assert len(found) == 5
 
 
+def test_without_odometry_a_lone_loop_is_held_until_the_next_keyframe_agrees(real_data):
+    """loop_consistency 2: a revisit gives loops from consecutive keyframes to neighbouring matches, and the second
+    one publishes; a loop no neighbour agrees with stays unpublished, with its reason."""
+    scans = kitti_frames(real_data)
+    n = len(scans)
+    detector = LoopClosureDetector(config(loop_consistency=2))
+    results = [detector.process(scan) for scan in drive_twice(scans, gap_s=60.0)]
+    revisit = results[n:]
+    assert revisit[0].loops == [] and "loop_consistency" in revisit[0].candidates[0].reason
+    assert np.isfinite(revisit[0].candidates[0].fitness)  # verified by ICP, then held
+    assert [(c.query_id, c.match_id) for r in revisit[1:] for c in r.loops] == [(n + i, i) for i in range(1, n)]
+    # one keyframe back at an old place, then somewhere else: held, never published
+    lone = LoopClosureDetector(config(loop_consistency=2))
+    for i, scan in enumerate(scans):
+        lone.process(Scan(scan.points, stamp_ns=i * SECOND))
+    back = lone.process(Scan(scans[3].points, stamp_ns=100 * SECOND))
+    assert back.loops == [] and back.candidates and "loop_consistency" in back.candidates[0].reason
+    # with odometry the drift check vets each loop: the same lone revisit is published at once
+    odometry = PoseBuffer(max_gap_ns=0)
+    vetted = LoopClosureDetector(config(loop_consistency=2))
+    for i, scan in enumerate([*scans, scans[3]]):
+        pose = np.eye(4)
+        pose[0, 3] = 3.0 * (i if i < n else 3)
+        stamp = (i if i < n else 100) * SECOND
+        odometry.add(stamp, pose)
+        result = vetted.process(Scan(scan.points, stamp_ns=stamp), odometry)
+    assert [(c.query_id, c.match_id) for c in result.loops] == [(n, 3)]
+
+
 def test_a_turned_revisit_reports_the_yaw_and_verification_the_relative_pose(real_data):
     scans = kitti_frames(real_data)
     detector = LoopClosureDetector(config(novelty_threshold=0.0))  # the same place twice in a row
