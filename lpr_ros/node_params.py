@@ -58,6 +58,8 @@ DESCRIPTIONS = {
     "distance_threshold": "a candidate is a loop when its descriptor distance is under this (learned models: 0 = the "
                           "threshold calibrated into the checkpoint)",
     "model": "descriptor model (lpr models lists them); its defaults come from config/<model>.yaml",
+    "loop_consistency": "without odometry, N > 0: a verified loop is published only when one of the N keyframes before "
+                        "it also had one, to a match within N keyframes of it (0: off)",
     "device": "torch device of a learned model: cpu, cuda, cuda:0, ...",
     "preprocessing.min_range_m": "drop points closer than this to the sensor",
     "preprocessing.max_range_m": "drop points farther than this (Scan Context: also its radius)",
