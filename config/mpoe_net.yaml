@@ -14,7 +14,7 @@
     candidate_threshold: 2.0        # with verification: candidates up to this go to ICP (0: distance_threshold). 2 = any
                                     # (L2 of unit descriptors): on the real hku_mb no distance tells a loop from a false
                                     # match (its false top-1 matches lie nearer than its true ones for every model,
-                                    # Scan Context too: lpr eval's separation 0.12-0.26, 0.5 is chance); with the
+                                    # Scan Context too: lpr eval's separation 0.12-0.36, 0.5 is chance); with the
                                     # calibrated thresholds GCP-Net, MPOE-Net and PTNet-PLT found 0 of its 12 revisiting
                                     # keyframes, FGF-Net 9; with 2 each found 10: the descriptor ranks the top_k
                                     # candidates and ICP decides
@@ -30,7 +30,7 @@
     odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     loop_consistency: 0             # without odometry, N > 0: a verified loop is published only when one of the N keyframes
                                     # before also had one, to a match within N keyframes (hku_mb, no odometry, 2: FGF-Net
-                                    # 29 true / 12 false -> 28 / 2, Scan Context 8 / 7 -> 6 / 5); 0: off
+                                    # 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
     database_path: ""               # load at start, save atomically on shutdown and every autosave period
     autosave_period_s: 60.0
     database_index: scan            # exact matrix-vector search (29x faster than the KD-tree for 256-d keys)
