@@ -80,6 +80,7 @@ def publish_laps(client: RosClient, scans: list[Scan], laps: int, start_ns: int,
 
 
 ALL_LOOPS = "max_loop_rate_hz:=0.0"  # these tests publish 10 scans a second and want every loop
+NO_DROP = "queue_size:=100"  # ... and every scan processed: the default queue of 5 drops the oldest under CI load
 
 
 def lio_sam_subscription(client: RosClient) -> list:
@@ -97,7 +98,7 @@ def lio_sam_subscription(client: RosClient) -> list:
 
 def test_node_reports_revisits_that_lio_sam_accepts(node_factory, client, kitti_scans):
     lio_sam = lio_sam_subscription(client)
-    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-r", "loop_closures:=/lio_loop/loop_closure_detection")
+    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", NO_DROP, "-r", "loop_closures:=/lio_loop/loop_closure_detection")
     assert client.wait_for_subscriber(), node.output()
     start = 1_700_000_000 * SECOND
     sent = publish_laps(client, kitti_scans, laps=2, start_ns=start)
@@ -124,7 +125,7 @@ def test_node_reports_revisits_that_lio_sam_accepts(node_factory, client, kitti_
 
 def test_remapped_points_topic_and_params_file_with_override(ros_domain, node_factory, kitti_scans):
     params = REPO / "config" / "scan_context.yaml"
-    node = node_factory("--params-file", str(params), "-p", "exclusion_window_s:=15.0", "-p", ALL_LOOPS,
+    node = node_factory("--params-file", str(params), "-p", "exclusion_window_s:=15.0", "-p", ALL_LOOPS, "-p", NO_DROP,
                         "-r", "points:=/velodyne_points",
                         "-p", "qos_overrides./velodyne_points.subscription.reliability:=reliable")
     assert node.wait_for_output("listening on /velodyne_points"), node.output()
@@ -289,7 +290,7 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
 def test_a_failing_save_is_reported_and_detection_goes_on(node_factory, client, kitti_scans, tmp_path):
     folder = tmp_path / "maps"
     folder.mkdir()
-    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", f"database_path:={folder / 'keyframes.lprdb'}",
+    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", NO_DROP, "-p", f"database_path:={folder / 'keyframes.lprdb'}",
                         "-p", "autosave_period_s:=0.3")
     assert client.wait_for_subscriber(), node.output()
     shutil.rmtree(folder)
