@@ -26,6 +26,7 @@ from lpr_core.queueing import PoseBuffer
 from lpr_core.scan import Scan
 
 Warn = Callable[[str], None]
+HELD = "held:"  # how the reason of a verified loop that loop_consistency held back begins
 
 
 @dataclass
@@ -298,7 +299,7 @@ class LoopClosureDetector:
         self._verified_loops = [*recent, (keyframe_id, accepted.match_id, accepted.match_session)]
         if any(abs(match - accepted.match_id) <= n and session == accepted.match_session for _, match, session in recent):
             return candidates
-        held = replace(accepted, accepted=False, reason=f"held: none of the {n} keyframes before had a loop within "
+        held = replace(accepted, accepted=False, reason=f"{HELD} none of the {n} keyframes before had a loop within "
                        f"{n} keyframes of this match (loop_consistency, without odometry)")
         return [held if c is accepted else c for c in candidates]
 

@@ -73,8 +73,12 @@ def test_without_odometry_loop_consistency_holds_back_lone_false_loops(real_data
     """The real Livox sequence without odometry (no drift check): with loop_consistency 2 a loop needs a loop of one
     of the two keyframes before it, to a neighbouring match; lone false loops go, runs of true ones stay."""
     hku = str(real_data / "sequences" / "hku_mb.npz")
-    off = _loops(lpr(hku, "--odometry", "none", "-p", "max_loop_rate_hz=0").stdout)
+    off_run = lpr(hku, "--odometry", "none", "-p", "max_loop_rate_hz=0")
+    off = _loops(off_run.stdout)
     on = lpr(hku, "--odometry", "none", "-p", "max_loop_rate_hz=0", "-p", "loop_consistency=2")
     assert on.returncode == 0, on.stderr
     true, false = _loops(on.stdout)
     assert false < off[1] and true > 0, (off, on.stdout)
+    held = re.search(r"loop_consistency held back (\d+) true and (\d+) false loops", on.stdout)
+    assert held and int(held.group(2)) > 0, on.stdout  # the false loops it removed are reported as held back
+    assert "held back" not in off_run.stdout

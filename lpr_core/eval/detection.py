@@ -18,7 +18,7 @@ import numpy as np
 
 from lpr_core.config import DetectorConfig
 from lpr_core.datasets.base import PlaceSequence
-from lpr_core.detector import LoopClosureDetector
+from lpr_core.detector import HELD, LoopClosureDetector
 from lpr_core.evaluation import LoopProtocol, revisit_mask
 from lpr_core.loops import LoopCandidate
 from lpr_core.queueing import PoseBuffer
@@ -31,6 +31,8 @@ class DetectionScores:
     ignored: int = 0  # between tp_m and fp_m
     rejected_true: int = 0  # candidates verification rejected whose match was true
     rejected_false: int = 0  # ... whose match was false
+    held_true: int = 0  # verified loops loop_consistency held back whose match was true
+    held_false: int = 0  # ... whose match was false
     queries: int = 0  # keyframes processed
     revisits: int = 0  # keyframes with an earlier keyframe (older than the exclusion window) within tp_m
     found_revisits: int = 0  # of those, how many got a true loop
@@ -52,9 +54,11 @@ class DetectionScores:
         reloc = (f", {self.relocalized} of {self.later_session_keyframes} later-session keyframes relocalized"
                  if self.later_session_keyframes else "")
         precision = "-" if np.isnan(self.precision) else f"{self.precision:.3f}"
+        held = (f"; loop_consistency held back {self.held_true} true and {self.held_false} false loops"
+                if self.held_true or self.held_false else "")
         return (f"{self.true_loops} true / {self.false_loops} false loops ({self.ignored} in the band), precision "
                 f"{precision}; {self.found_revisits} of {self.revisits} revisiting keyframes found; verification "
-                f"rejected {self.rejected_true} true and {self.rejected_false} false candidates; {self.queries} keyframes, "
+                f"rejected {self.rejected_true} true and {self.rejected_false} false candidates{held}; {self.queries} keyframes, "
                 f"{ms:.1f} ms/scan median, per keyframe {np.median(key):.1f} ms median and {np.percentile(key, 90):.1f} "
                 f"ms p90{reloc}")
 
@@ -119,6 +123,9 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
                     scores.ignored += not (true or false)
                     relocalized |= true and later and session_of[c.match_id] < session_of[c.query_id]
                     found |= true
+                elif c.reason.startswith(HELD):  # verified, held back by loop_consistency
+                    scores.held_true += true
+                    scores.held_false += false
                 elif np.isfinite(c.fitness):  # judged by verification (not merely ranked below the accepted one)
                     scores.rejected_true += true
                     scores.rejected_false += false
