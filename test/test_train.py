@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +73,9 @@ def test_train_validates_the_untrained_net_keeps_the_best_epoch_and_resumes(tiny
     assert sidecar["training"]["command"].startswith("lpr train --model gcp_net --config ")
     assert sidecar["training"]["data"] == ["sim:5:vlp16"] and sidecar["training"]["seed"] == 0
     assert sidecar["training"]["wall_time_s"] > 0
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    assert sidecar["training"]["commit"] == head  # the commit the run started from (this checkout's)
     if np.isfinite(sidecar["metrics"]["val_threshold"]) and sidecar["metrics"]["val_threshold"] > 0:
         assert sidecar["distance_threshold"] == pytest.approx(sidecar["metrics"]["val_threshold"])
     assert f"(epoch {best}, the best validated" in capsys.readouterr().out

@@ -102,6 +102,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(config.num_threads)
     started = time.monotonic()
+    source = commit()  # the code this run started from: later commits while it trains are not what it ran
     model = build_model(config, params_file)
     if device != "cpu":
         from lpr_core.models.torch_model import torch_device
@@ -181,7 +182,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         _append_log(out / "log.csv", row)
         if best_epoch == 0 or _score(figures) > _score(validation):
             best_epoch, validation = epoch, figures
-            _save_checkpoint(model, out, config, command, epoch, step, elapsed, validation, _untrained_validation(out))
+            _save_checkpoint(model, out, config, command, source, epoch, step, elapsed, validation,
+                             _untrained_validation(out))
         with atomic_write(state_path) as f:
             torch.save({"network": model.network.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch, "step": step,
                         "elapsed_s": elapsed}, f)
@@ -228,10 +230,11 @@ def _step(model: TorchDescriptorModel, optimiser: torch.optim.Optimizer, prepare
     return float(loss.detach()), info
 
 
-def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig, command: str, epoch: int, step: int,
-                     elapsed_s: float, validation: dict[str, float], untrained: dict[str, float]) -> None:
+def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig, command: str, source_commit: str,
+                     epoch: int, step: int, elapsed_s: float, validation: dict[str, float], untrained: dict[str, float]
+                     ) -> None:
     info: dict[str, Any] = {
-        "training": {"command": command, "commit": commit(), "data": list(config.data),
+        "training": {"command": command, "commit": source_commit, "data": list(config.data),
                      "validation_data": list(config.validation), "epochs": epoch, "steps": step, "seed": config.seed,
                      "wall_time_s": round(elapsed_s, 1),
                      "config": _jsonable(asdict(config))},
