@@ -18,7 +18,10 @@
                                     # candidates and ICP decides
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
-    yaw_views: 1                    # 2: the descriptor summed over the scan turned 0 and 180 deg (reverse revisits), 2 passes
+    yaw_views: 2                    # the descriptor summed over the scan turned 0 and 180 deg (reverse revisits), 2 passes:
+                                    # on validation worlds 901 + 904 recall@1 / F1max 0.907 / 0.892 vs 0.884 / 0.874 at 1.
+                                    # A narrow field of view (Livox Avia, 70 deg) turned 180 deg sees another scene: 1
+                                    # there (hku_mb without odometry: 29 true / 23 false loops at 2, 29 / 13 at 1)
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
     keyframe_distance_m: 1.0        # with odometry: a keyframe after this much travel (LIO-SAM, hdl_graph_slam: 1-2 m) ...
     keyframe_rotation_deg: 10.0     # ... or this much rotation
@@ -27,7 +30,7 @@
     odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     loop_consistency: 0             # without odometry, N > 0: a verified loop is published only when one of the N keyframes
                                     # before also had one, to a match within N keyframes (hku_mb, no odometry, 2: FGF-Net
-                                    # 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
+                                    # at 1 view 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
     database_path: ""               # load at start, save atomically on shutdown and every autosave period
     autosave_period_s: 60.0
     database_index: scan            # exact matrix-vector search (29x faster than the KD-tree for 256-d keys)

@@ -26,7 +26,7 @@
     odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     loop_consistency: 0             # without odometry, N > 0: a verified loop is published only when one of the N keyframes
                                     # before also had one, to a match within N keyframes (hku_mb, no odometry, 2: FGF-Net
-                                    # 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
+                                    # at 1 view 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
     database_path: ""               # load at start, save atomically on shutdown and every autosave period
     autosave_period_s: 60.0
     database_index: scan            # exact matrix-vector search (29x faster than the KD-tree for 256-d keys)

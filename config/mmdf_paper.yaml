@@ -21,7 +21,7 @@
     odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     loop_consistency: 0             # without odometry, N > 0: a verified loop is published only when one of the N keyframes
                                     # before also had one, to a match within N keyframes (hku_mb, no odometry, 2: FGF-Net
-                                    # 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
+                                    # at 1 view 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
     lidar_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # LiDAR pose in the odometry's child frame: x y z roll pitch yaw
     verification: icp               # icp: verify candidates geometrically; none: descriptor only
     max_loop_rate_hz: 1.0           # at most this many published loops per second of message time (0: no limit)

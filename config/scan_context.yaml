@@ -18,7 +18,7 @@
     odometry_slack_m: 5.0           # ... plus this from where odometry puts it (odometry_drift 0: no check)
     loop_consistency: 0             # without odometry, N > 0: a verified loop is published only when one of the N keyframes
                                     # before also had one, to a match within N keyframes (hku_mb, no odometry, 2: FGF-Net
-                                    # 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
+                                    # at 1 view 29 true / 13 false -> 28 / 5, Scan Context 8 / 7 -> 6 / 5); 0: off
     min_points: 100                 # scans with fewer valid points are rejected (counted in diagnostics)
     lidar_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # LiDAR pose in the odometry's child frame: x y z roll pitch yaw
     verification: icp               # icp: verify candidates geometrically (relative pose + covariance); none: descriptor only
