@@ -12,10 +12,10 @@
     candidate_threshold: 2.0        # with verification: candidates up to this go to ICP (0: distance_threshold). 2 = any
                                     # (L2 of unit descriptors): on the real hku_mb no distance tells a loop from a false
                                     # match (its false top-1 matches lie nearer than its true ones for every model,
-                                    # Scan Context too: lpr eval's separation 0.12-0.36, 0.5 is chance); with the
-                                    # calibrated thresholds GCP-Net, MPOE-Net and PTNet-PLT found 0 of its 12 revisiting
-                                    # keyframes, FGF-Net 9; with 2 each found 10: the descriptor ranks the top_k
-                                    # candidates and ICP decides
+                                    # Scan Context too: lpr eval's separation 0.12-0.40, 0.5 is chance); with the
+                                    # calibrated thresholds MPOE-Net and PTNet-PLT found 0 of its 12 revisiting keyframes,
+                                    # GCP-Net 4 (previous checkpoint 0), FGF-Net 7 (9 at one view); with 2 each found
+                                    # 10: the descriptor ranks the top_k candidates and ICP decides
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
     yaw_views: 2                    # the descriptor summed over the scan turned 0 and 180 deg (reverse revisits), 2 passes:
