@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from lpr_core.config import load_detector_config
+
 LPR = str(Path(sys.executable).parent / "lpr")
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 LOOP = ["sim:0:vlp16:loop", "--data-option", "sim.scans=100", "--data-option", "sim.spacing=2.0",
@@ -42,7 +44,9 @@ def test_scan_context_closes_the_simulated_loop_without_false_loops_and_names_it
 
 @pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
 def test_a_learned_model_reports_the_threshold_calibrated_in_its_checkpoint() -> None:
-    calibrated = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())["distance_threshold"]
+    sidecar = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())
+    views = load_detector_config(model="fgf_net").yaw_views  # the threshold calibrated for the views it runs with
+    calibrated = (sidecar.get("distance_thresholds") or {}).get(str(views), sidecar["distance_threshold"])
     run = lpr(*LOOP, "--model", "fgf_net")
     assert run.returncode == 0, run.stderr
     # what the detector ran with, not the config's 0 (= calibrated); with ICP the top_k candidates go to it whatever
