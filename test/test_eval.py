@@ -14,6 +14,7 @@ import pytest
 
 from lpr_core.datasets.base import PlaceSequence, open_dataset
 from lpr_core.datasets.cache import PreparedCache
+from lpr_core.errors import ConfigError
 from lpr_core.eval.baselines import NO_MATCH_DISTANCE, map_closures_sequence
 from lpr_core.eval.report import write_report
 from lpr_core.eval.runner import (
@@ -185,6 +186,30 @@ def test_untrained_network_and_its_histogram_join_the_table(tmp_path: Path) -> N
     untrained = results.figure("fgf_net (untrained)", "oxford")
     assert untrained.ar1 is not None and len(untrained.recall_at_n) == 25 and untrained.ms_per_scan > 0
     assert results.figure("histogram (fgf_net input)", "oxford").ar1 is not None
+
+
+def test_a_parameter_override_reaches_the_model_and_its_untrained_network(tmp_path: Path) -> None:
+    root = tmp_path / "oxford"
+    _pointnetvlad_fixture(root)
+    parser = argparse.ArgumentParser()
+    eval_command.add_arguments(parser)
+    args = parser.parse_args(["--models", "fgf_net", "--checkpoint", "fgf_net=none", "--data", str(root), "--out",
+                              str(tmp_path / "out"), "-p", "fgf_net:yaw_views=1", "-p", "top_k=5"])
+    params = eval_command.model_params(args.param)
+    assert params == {"fgf_net": {"yaw_views": 1}, "": {"top_k": 5}}
+    config = EvalConfig(models=("fgf_net",), checkpoints={"fgf_net": "none"}, data=(str(root),),
+                        params={"fgf_net": {"yaw_views": 1}}, map_closures=False)
+    shipped_views = build_methods(EvalConfig(models=("fgf_net",), checkpoints={"fgf_net": "none"}, data=(str(root),),
+                                             map_closures=False))[1].model
+    untrained = build_methods(config)[1]
+    assert untrained.model is not None and untrained.model.yaw_views == 1 != shipped_views.yaw_views  # config: 2
+    assert "yaw_views=1" in untrained.note
+    with pytest.raises(ConfigError, match="mpoe_net"):  # a model --models does not name
+        build_methods(EvalConfig(models=("fgf_net",), data=(str(root),), params={"mpoe_net": {"yaw_views": 1}}))
+    with pytest.raises(ConfigError, match="yaw_views"):  # out of range: the node's own check
+        build_methods(EvalConfig(models=("fgf_net",), data=(str(root),), params={"": {"yaw_views": 9}}))
+    with pytest.raises(ConfigError, match="names no parameter"):
+        eval_command.model_params(["fgf_net:=1"])
 
 
 def test_revisits_driven_the_other_way_are_scored_on_their_own() -> None:

@@ -4,8 +4,9 @@
     write_report(results, out_dir)   # lpr_core.eval.report: results.md, results.json, PNG plots
 
 Methods: each learned model of `models` (its shipped checkpoint, a `checkpoints` file, or `none`) and its untrained
-network; always Scan Context (with its own column-shift distance), a range-height histogram of each distinct
-preprocessing the models use (Scan Context's when there is no learned model) and MapClosures (lpr_core.eval.baselines).
+network, both with the model's node parameters (config/<model>.yaml) updated by `params` (e.g. yaw_views); always
+Scan Context (with its own column-shift distance), a range-height histogram of each distinct preprocessing the models
+use (Scan Context's when there is no learned model) and MapClosures (lpr_core.eval.baselines).
 Descriptors go through the models' own prepare() and the PreparedCache, learned ones through
 lpr_core.train.trainer.describe_sequence, exactly as in training validation.
 
@@ -52,6 +53,7 @@ class EvalConfig:
     models: tuple[str, ...] = ()
     data: tuple[str, ...] = ()
     checkpoints: dict[str, str] = field(default_factory=dict)  # model -> checkpoint file, or "none"
+    params: dict[str, dict[str, Any]] = field(default_factory=dict)  # model ("" every learned one) -> node parameters
     poses: str = "gt"  # where bags' poses come from (lpr_core.datasets.bag.set_default_poses)
     data_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # per source, as open_dataset takes them
     exclusion_window_s: float = 30.0
@@ -147,9 +149,19 @@ def build_methods(config: EvalConfig) -> list[Method]:
     from lpr_core.config import load_detector_config
     from lpr_core.models import load_model
 
+    unknown = set(config.params) - set(config.models) - {""}
+    if unknown:
+        raise ConfigError(f"parameters for {', '.join(sorted(unknown))}, which --models does not name")
+
     def load(name: str, checkpoint: str) -> DescriptorModel:
-        detector = load_detector_config(None, name, {"checkpoint": checkpoint, "num_threads": config.num_threads})
+        overrides = {**config.params.get("", {}), **config.params.get(name, {})} if name != REFERENCE else {}
+        detector = load_detector_config(None, name, {**overrides, "checkpoint": checkpoint,
+                                                     "num_threads": config.num_threads})
         return load_model(detector, warn=lambda text: None)
+
+    def with_params(note: str, name: str) -> str:
+        overrides = {**config.params.get("", {}), **config.params.get(name, {})}
+        return note + "".join(f", {key}={value}" for key, value in overrides.items())
 
     methods = [Method(REFERENCE, load(REFERENCE, ""))]
     learned: list[DescriptorModel] = []
@@ -162,10 +174,11 @@ def build_methods(config: EvalConfig) -> list[Method]:
             raise ConfigError(f"model {name} is training-free; lpr eval always runs {REFERENCE} and {MAP_CLOSURES}")
         if checkpoint != "none":
             try:
-                methods.append(Method(name, load(name, checkpoint), f"checkpoint {checkpoint or 'shipped'}"))
+                note = with_params(f"checkpoint {checkpoint or 'shipped'}", name)
+                methods.append(Method(name, load(name, checkpoint), note))
             except ConfigError as exc:
                 methods.append(Method(name, None, f"not evaluated: {exc}"))
-        methods.append(Method(f"{name} (untrained)", untrained, "seeded initial weights"))
+        methods.append(Method(f"{name} (untrained)", untrained, with_params("seeded initial weights", name)))
         learned.append(untrained)
     for model in _distinct_preprocessing(learned) or [methods[0].model]:
         assert model is not None

@@ -1,5 +1,6 @@
-"""`lpr eval --models NAME... --data SPEC... --out DIR [--checkpoint NAME=FILE ...]`: learned models against Scan
-Context, MapClosures, a range-height histogram and their own untrained networks, on the same data in one run.
+"""`lpr eval --models NAME... --data SPEC... --out DIR [--checkpoint NAME=FILE ...] [-p [NAME:]PARAM=VALUE ...]`:
+learned models against Scan Context, MapClosures, a range-height histogram and their own untrained networks, on the
+same data in one run; -p sets a node parameter (config/<model>.yaml) of one model or all, e.g. fgf_net:yaw_views=1.
 
 Loop closure by the LoGG3D-Net protocol on every sequence, retrieval by the PointNetVLAD protocol where a dataset
 has several runs or sequences, per-scan time of every method (lpr_core.eval.runner). Writes DIR/results.md,
@@ -22,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "PointNetVLAD root, a PCD folder with poses, an npz sequence, a bag; A+B joins specs")
     parser.add_argument("--checkpoint", action="append", default=[], metavar="NAME=FILE",
                         help="weights of a model (default: the shipped checkpoint; FILE 'none': untrained only)")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="[NAME:]PARAM=VALUE",
+                        help="a node parameter of every learned model, or of model NAME only, and of its untrained "
+                             "network, e.g. -p fgf_net:yaw_views=1 (value read as YAML)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--poses", default="gt", choices=("gt", "kiss-icp"), help="where a bag's poses come from")
     parser.add_argument("--data-option", action="append", default=[], metavar="SOURCE.NAME=VALUE",
@@ -68,6 +72,21 @@ def data_options(items: list[str]) -> dict[str, dict]:
     return out
 
 
+def model_params(items: list[str]) -> dict[str, dict]:
+    """[NAME:]PARAM=VALUE items -> {model or "": {param: value}} (values parsed as YAML scalars)."""
+    import yaml
+
+    from lpr_core.errors import ConfigError
+
+    out: dict[str, dict] = {}
+    for key, value in parse_pairs(items, "--param").items():
+        model, _, name = key.rpartition(":")
+        if not name:
+            raise ConfigError(f"--param {key!r} names no parameter")
+        out.setdefault(model.strip(), {})[name.strip()] = yaml.safe_load(value)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     import shlex
     import sys
@@ -76,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
     from lpr_core.eval.runner import EvalConfig, evaluate
 
     config = EvalConfig(models=tuple(args.models), data=tuple(args.data),
-                        checkpoints=parse_pairs(args.checkpoint, "--checkpoint"), poses=args.poses,
+                        checkpoints=parse_pairs(args.checkpoint, "--checkpoint"), params=model_params(args.param),
+                        poses=args.poses,
                         data_options=data_options(args.data_option),
                         exclusion_window_s=args.exclusion_window_s, retrieval_m=args.retrieval_m,
                         retrieval_exclude_s=args.retrieval_exclude_s, timing_scans=args.timing_scans,
