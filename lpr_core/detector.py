@@ -20,6 +20,7 @@ import numpy as np
 from lpr_core.config import DetectorConfig
 from lpr_core.database import DatabaseSchema, KeyframeDatabase, open_database
 from lpr_core.errors import ConfigError
+from lpr_core.geometry import azimuth_coverage_deg
 from lpr_core.loops import LoopCandidate
 from lpr_core.models import DescriptorModel, load_model
 from lpr_core.queueing import PoseBuffer
@@ -27,6 +28,7 @@ from lpr_core.scan import Scan
 
 Warn = Callable[[str], None]
 HELD = "held:"  # how the reason of a verified loop that loop_consistency held back begins
+NARROW_FOV_DEG = 180.0  # a sensor seeing less azimuth than this gains nothing from the scan turned 180 degrees
 
 
 @dataclass
@@ -97,6 +99,8 @@ class LoopClosureDetector:
                  model: DescriptorModel | None = None, warn: Warn = _stderr) -> None:
         self.config = config
         self.model: DescriptorModel = load_model(config, warn) if model is None else model
+        self.warn = warn
+        self._field_of_view_checked = False
         self.threshold = distance_threshold(config, self.model)
         self.policy = KeyframePolicy(config)
         self.verification = config.verification_config() if config.verification == "icp" else None
@@ -186,6 +190,9 @@ class LoopClosureDetector:
             result.rejected = (f"only {len(prepared.points)} valid points after preprocessing "
                                f"(min_points is {self.config.min_points}; {len(scan)} decoded{invalid})")
             return result
+        if not self._field_of_view_checked:
+            self._field_of_view_checked = True
+            self._check_field_of_view(scan)
         descriptor = self.model.describe([prepared])[0]
         key = self.model.key(descriptor[None])[0]
         t2 = time.perf_counter()
@@ -220,6 +227,18 @@ class LoopClosureDetector:
         self._last_descriptor = descriptor
         result.keyframe_id = keyframe_id
         return result
+
+    def _check_field_of_view(self, scan: Scan) -> None:
+        """Warn once, at the first keyframe, when yaw_views turns the scan of a narrow field of view sensor."""
+        views = int(getattr(self.model, "yaw_views", 1))
+        if views <= 1:
+            return
+        seen = azimuth_coverage_deg(scan.points)
+        if seen < NARROW_FOV_DEG:
+            self.warn(f"yaw_views {views}, but the sensor sees only about {seen:.0f} degrees of azimuth: the scan turned "
+                      f"by {360 / views:g} degrees faces what it never sees and only adds look-alike matches; set "
+                      "yaw_views: 1 for this sensor (the Livox Avia's hku_mb, FGF-Net without odometry: "
+                      "23 false loops at two views, 13 at one)")
 
     def start_new_session(self, stamp_ns: int) -> str:
         """The clock jumped back (a bag looped, sim time reset): what came before becomes an earlier session, so

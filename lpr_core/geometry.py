@@ -62,6 +62,20 @@ def pose_yaw(T: np.ndarray) -> float:
     return float(np.arctan2(T[1, 0], T[0, 0]))
 
 
+def azimuth_coverage_deg(points: np.ndarray, bin_deg: float = 5.0, min_range_m: float = 1.0) -> float:
+    """How much of the horizon a scan sees: degrees of azimuth (sensor frame, about z) in bins of bin_deg that hold
+    at least 0.05% of its points beyond min_range_m (the vehicle's own body left out). A spinning LiDAR's sweep
+    gives 320-360 (KITTI, NCLT, the Hesai and Velodyne samples of ../shared/data/real/sensors), a Livox Avia 75-80,
+    a Hesai AT128 120."""
+    xy = np.asarray(points, dtype=np.float64)[:, :2]
+    xy = xy[np.isfinite(xy).all(axis=1) & (np.hypot(xy[:, 0], xy[:, 1]) > min_range_m)]
+    if not len(xy):
+        return 0.0
+    bins = max(1, round(360.0 / bin_deg))
+    counts = np.histogram(np.degrees(np.arctan2(xy[:, 1], xy[:, 0])), bins=bins, range=(-180.0, 180.0))[0]
+    return float((counts >= max(1.0, 0.0005 * len(xy))).sum() * 360.0 / bins)
+
+
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Angle(s) wrapped into [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi

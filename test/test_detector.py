@@ -7,6 +7,7 @@ import pytest
 
 from lpr_core.config import load_detector_config
 from lpr_core.detector import LoopClosureDetector
+from lpr_core.geometry import azimuth_coverage_deg
 from lpr_core.io.readers import read_kitti_bin, read_kitti_poses, read_pcd
 from lpr_core.queueing import PoseBuffer
 from lpr_core.scan import Scan
@@ -209,3 +210,25 @@ def test_odometry_refuses_a_look_alike_place_far_from_where_it_says_we_are(real_
         assert len(result.candidates) == 1 and bool(result.loops) == accepted, result.candidates
         if not accepted:
             assert "odometry puts the keyframes 60.0 m apart" in result.candidates[0].reason
+
+
+def test_yaw_views_on_a_narrow_field_of_view_sensor_warns_once_and_names_the_fix(real_data):
+    livox = np.load(real_data / "sequences/hku_mb.npz")
+    narrow = [Scan(livox[f"xyz_{i:06d}"].astype(np.float32), stamp_ns=(i + 1) * SECOND) for i in range(2)]
+    at128 = read_pcd(real_data / "sensors/hesai_at128.pcd")
+    spinning = kitti_frames(real_data)[0]
+    assert azimuth_coverage_deg(narrow[0].points) < 90 and 90 < azimuth_coverage_deg(at128.points) < 180
+    assert azimuth_coverage_deg(spinning.points) > 300
+
+    def warnings(scans: list[Scan], views: int) -> list[str]:
+        said: list[str] = []
+        detector = LoopClosureDetector(load_detector_config(None, "fgf_net", {
+            "checkpoint": "none", "distance_threshold": 0.5, "yaw_views": views, "num_threads": 1}), warn=said.append)
+        for scan in scans:
+            assert detector.process(scan).keyframe_id is not None
+        return [text for text in said if "degrees of azimuth" in text]
+
+    said = warnings(narrow, 2)
+    assert len(said) == 1 and "yaw_views 2" in said[0] and "set yaw_views: 1" in said[0]  # once, not per scan
+    assert len(warnings([at128], 2)) == 1
+    assert warnings(narrow, 1) == [] and warnings([spinning], 2) == []
