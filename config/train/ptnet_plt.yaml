@@ -2,18 +2,16 @@
 # Simulated drives only (the shipped checkpoint must not be trained on KITTI/MulRan, CC BY-NC-SA): three sensors,
 # randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
 model: ptnet_plt
-data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:104:os128", "sim:105:vlp16",
-       "sim:106:hdl64", "sim:107:os128", "sim:108:vlp16", "sim:109:hdl64", "sim:110:os128", "sim:111:vlp16",
-       "sim:112:hdl64:loop", "sim:113:vlp16:figure8", "sim:114:os128:loop", "sim:115:hdl64:figure8",
-       "sim:116:vlp16:loop", "sim:117:os128:figure8", "sim:118:hdl64:reverse", "sim:119:os128:reverse",
-       "sim:120:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/00/poses.txt", "sim:121:vlp16:kitti:../shared/data/real/kitti_odometry/sequences/02/poses.txt",
-       "sim:122:os128:kitti:../shared/data/real/kitti_odometry/sequences/05/poses.txt", "sim:123:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/06/poses.txt"]
-                                  # 24 drives of 300 scans: tours, loops, figure-eights, out-and-back, KITTI paths
-                                  # (08's is held out for lpr eval), with mixed batches as the
-                                  # shipped run of d668230 (four worlds of 500, validation on 901 only: 0.68 / 0.615 at
-                                  # two views); twelve worlds of 300 in one-drive batches validated at 0.56 / 0.47 (3c08ee6)
-validation: ["sim:901:hdl64", "sim:904:os128:loop"]   # held out: two worlds and two sensors, never trained on
-sim: {scans: 300, camera: false, randomize: true}
+data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
+                                  # four worlds of 500 with mixed batches: the shipped run. Twelve worlds of 300 with
+                                  # one-drive batches (as the other three; commit 3c08ee6) validated at 0.56 / 0.47
+                                  # (recall@1 / F1max at yaw_views 2, epoch 2 of 6 with patience 4), below this
+                                  # checkpoint's 0.68 / 0.615 at two views: not shipped. FGF-Net's 24 drives of 300 in
+                                  # mixed batches, validated on 901 + 904 with patience 3 (63518db, 280 steps, 43.5 min),
+                                  # peaked at epoch 4 with 0.827 / 0.741, below this checkpoint's 0.835 / 0.799 there
+                                  # (lpr calibrate --yaw-views 2 on those two worlds): not shipped either
+validation: ["sim:901:hdl64"]     # held out: another world, never trained on (lpr eval reports on sim:900)
+sim: {scans: 500, camera: false, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
 positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
 negative_m: 20.0                  # ... different beyond 20 m
@@ -24,7 +22,7 @@ steps_per_epoch: 40                # a validation every 40 steps: the checkpoint
 lr: 0.0003                        # [C] the paper gives none
 weight_decay: 0.0001
 time_budget_min: 60
-patience: 3                       # stop three validated epochs after the best
+patience: 2                       # stop two validated epochs after the best (the shipped run was stopped by hand so)
 validation_window_s: 10.0
 loss: {name: triplet, margin: 0.2}   # [P] triplet margin loss; margin [C]
 augment: {rotation_deg: 180.0, unit: 50.0}   # full yaw; metric points: jitter and translation in units of 50 m

@@ -31,6 +31,7 @@ def calibrate(config: TrainConfig, checkpoint: str, yaw_views: list[int], *, par
               command: str = "", cache_root: Path | None = None) -> dict[int, dict[str, float]]:
     """Validate `checkpoint` ("" the shipped one) at each yaw_views on config.validation and record the
     thresholds in its sidecar; returns the validation figures by yaw_views."""
+    source = commit()  # the code that validates: later commits while it runs are not what it ran
     path = resolve_checkpoint(config.model, checkpoint)
     if path is None:
         raise ConfigError("lpr calibrate needs trained weights, not checkpoint none")
@@ -53,7 +54,7 @@ def calibrate(config: TrainConfig, checkpoint: str, yaw_views: list[int], *, par
     records: dict[str, Any] = dict(sidecar.get("calibration") or {})
     for views, figures in results.items():
         thresholds[str(views)] = figures["val_threshold"]
-        records[str(views)] = {"command": command, "commit": commit(), "validation_data": list(config.validation),
+        records[str(views)] = {"command": command, "commit": source, "validation_data": list(config.validation),
                                "metrics": figures, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     sidecar["distance_thresholds"], sidecar["calibration"] = thresholds, records
     atomic_write_text(sidecar_path, json.dumps(sidecar, indent=1))

@@ -6,8 +6,9 @@ Every epoch ends with a validation on the held-out sequences (loop-closure recal
 reaching it, which becomes the checkpoint's calibrated `distance_threshold`); the untrained network is validated
 first (epoch 0 of the log). OUT/<model>.pt is the best validated epoch so far (by recall@1 + F1max), not the last:
 the loss keeps falling after a model stops generalising. OUT/state.pt is the last epoch, to resume. A run that is stopped
-(Ctrl-C, the time budget, a crash) resumes from OUT/state.pt at its next start with the same command. Inputs go
-through the model's own prepare() and to_tensors(), exactly as at inference; prepared samples are cached on disk.
+(Ctrl-C, the time budget, a crash) resumes from OUT/state.pt at its next start with the same command. The time budget
+counts training steps and each epoch's validation (not the sample preparation before them). Inputs go through the
+model's own prepare() and to_tensors(), exactly as at inference; prepared samples are cached on disk.
 """
 
 from __future__ import annotations
@@ -131,9 +132,9 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         _append_log(out / "log.csv", {"epoch": 0, "step": 0, "seconds": 0.0, **untrained})
         print(f"untrained: validation recall@1 {untrained['val_recall_at_1']:.3f}, F1max {untrained['val_f1_max']:.3f}",
               file=sys.stderr)
-    started = time.monotonic()  # the time budget is for training: preparing samples and validating are not in it
+    started = time.monotonic()  # the time budget is training and each epoch's validation: preparing samples and
+                                # validating the untrained network before them are not in it
     best_epoch, validation = _best_validation(out)
-    first_step = step
     budget_s = config.time_budget_min * 60
     while epoch < config.epochs:
         if config.patience and epoch - best_epoch >= config.patience:
@@ -150,6 +151,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         losses: list[float] = []
         stats: dict[str, list[float]] = {"active": [], "pos_d": [], "neg_d": []}
         out_of_time = False
+        epoch_started = time.monotonic()
         for batch in bar:
             prepared = [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
                         for s in (index.samples[i] for i in batch)]
@@ -161,7 +163,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
             step += 1
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", active=f"{info['active']:.2f}")
             if not progress and len(losses) % 25 == 0:  # a log line now and then when there is no progress bar
-                rate = (time.monotonic() - started) / max(step - first_step, 1)
+                rate = (time.monotonic() - epoch_started) / len(losses)  # training steps only, no validation
                 print(f"{config.model} epoch {epoch + 1} step {len(losses)}/{len(batches)}: loss "
                       f"{np.mean(losses[-25:]):.4f}, {rate:.1f} s/step", file=sys.stderr, flush=True)
             if elapsed_before + time.monotonic() - started > budget_s:
@@ -174,8 +176,10 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
             break
         scheduler.step()
         epoch += 1
+        validation_started = time.monotonic()
         figures = validate(model, cache, val_seqs, config)
         elapsed = elapsed_before + time.monotonic() - started
+        validation_s = time.monotonic() - validation_started
         row = {"epoch": epoch, "step": step, "seconds": round(elapsed, 1),
                "train_loss": float(np.mean(losses)) if losses else float("nan"),
                **{k: _finite_mean(v) for k, v in stats.items()}, **figures}
@@ -189,7 +193,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
                         "elapsed_s": elapsed}, f)
         _plot(out / "log.csv", out / "curves.png")
         print(f"epoch {epoch}: loss {row['train_loss']:.4f}, validation recall@1 {figures['val_recall_at_1']:.3f}, "
-              f"F1max {figures['val_f1_max']:.3f} (best: epoch {best_epoch})", file=sys.stderr)
+              f"F1max {figures['val_f1_max']:.3f} (best: epoch {best_epoch}; {validation_started - epoch_started:.0f} s "
+              f"training, {validation_s:.0f} s validation)", file=sys.stderr)
     return TrainResult(out / f"{config.model}.pt", epoch, step, elapsed_before + time.monotonic() - started, validation,
                        best_epoch)
 
