@@ -64,9 +64,9 @@ def pose_yaw(T: np.ndarray) -> float:
 
 def azimuth_coverage_deg(points: np.ndarray, bin_deg: float = 5.0, min_range_m: float = 1.0) -> float:
     """How much of the horizon a scan sees: degrees of azimuth (sensor frame, about z) in bins of bin_deg that hold
-    at least 0.05% of its points beyond min_range_m (the vehicle's own body left out). A spinning LiDAR's sweep
-    gives 320-360 (KITTI, NCLT, the Hesai and Velodyne samples of ../shared/data/real/sensors), a Livox Avia 75-80,
-    a Hesai AT128 120."""
+    at least 0.05% of its points beyond min_range_m (the vehicle's own body left out). A whole spinning sweep gives
+    320-360 (KITTI, NCLT, nine of the samples in ../shared/data/real/sensors), a Livox Avia 75-80, a Hesai AT128 120;
+    the hesai_xt32m, hesai_ot128 and velodyne_vlp32 samples are part sweeps (110, 175, 190)."""
     xy = np.asarray(points, dtype=np.float64)[:, :2]
     xy = xy[np.isfinite(xy).all(axis=1) & (np.hypot(xy[:, 0], xy[:, 1]) > min_range_m)]
     if not len(xy):

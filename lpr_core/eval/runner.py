@@ -153,15 +153,16 @@ def build_methods(config: EvalConfig) -> list[Method]:
     if unknown:
         raise ConfigError(f"parameters for {', '.join(sorted(unknown))}, which --models does not name")
 
+    def overrides(name: str) -> dict[str, Any]:
+        return {**config.params.get("", {}), **config.params.get(name, {})} if name != REFERENCE else {}
+
     def load(name: str, checkpoint: str) -> DescriptorModel:
-        overrides = {**config.params.get("", {}), **config.params.get(name, {})} if name != REFERENCE else {}
-        detector = load_detector_config(None, name, {**overrides, "checkpoint": checkpoint,
+        detector = load_detector_config(None, name, {**overrides(name), "checkpoint": checkpoint,
                                                      "num_threads": config.num_threads})
         return load_model(detector, warn=lambda text: None)
 
     def with_params(note: str, name: str) -> str:
-        overrides = {**config.params.get("", {}), **config.params.get(name, {})}
-        return note + "".join(f", {key}={value}" for key, value in overrides.items())
+        return note + "".join(f", {key}={value}" for key, value in overrides(name).items())
 
     methods = [Method(REFERENCE, load(REFERENCE, ""))]
     learned: list[DescriptorModel] = []
