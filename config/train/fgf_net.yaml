@@ -18,8 +18,9 @@ negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 3                # four views of each place per batch: Smooth-AP ranks several positives
 one_sequence_batches: true        # [C] negatives from the same drive, not other drives (sensor, mount): see mpoe_net.yaml
-epochs: 20
-steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
+epochs: 4                         # the cosine learning rate reaches its floor in the last epoch the budget allows:
+steps_per_epoch: 110               # 5.5 s a step and a two-view validation of 901 + 904 take about 14 min an epoch
+                                   # (the previous run: 20 epochs of 60 steps, the rate still at 0.65x when 60 min ran out)
 lr: 0.001                         # [R] MinkLoc3Dv2: Adam 1e-3, weight decay 1e-4
 weight_decay: 0.0001
 time_budget_min: 60
