@@ -237,8 +237,7 @@ class LoopClosureDetector:
         if seen < NARROW_FOV_DEG:
             self.warn(f"yaw_views {views}, but the sensor sees only about {seen:.0f} degrees of azimuth: the scan turned "
                       f"by {360 / views:g} degrees faces what it never sees and only adds look-alike matches; set "
-                      "yaw_views: 1 for this sensor (the Livox Avia's hku_mb, FGF-Net without odometry: "
-                      "23 false loops at two views, 13 at one)")
+                      "yaw_views: 1 for this sensor (README, Loop closure on real data: the Livox Avia's hku_mb)")
 
     def start_new_session(self, stamp_ns: int) -> str:
         """The clock jumped back (a bag looped, sim time reset): what came before becomes an earlier session, so
