@@ -18,9 +18,13 @@ negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 3                # four views of each place per batch: Smooth-AP ranks several positives
 one_sequence_batches: true        # [C] negatives from the same drive, not other drives (sensor, mount): see mpoe_net.yaml
-epochs: 4                         # the cosine learning rate reaches its floor in the last epoch the budget allows:
-steps_per_epoch: 110               # 5.5 s a step and a two-view validation of 901 + 904 take about 14 min an epoch
-                                   # (the previous run: 20 epochs of 60 steps, the rate still at 0.65x when 60 min ran out)
+epochs: 20
+steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
+                                   # Tried (commit 0fa0eab): 4 epochs of 110 steps, so that the cosine rate anneals within
+                                   # the budget. Validated at the node's two views (901 + 904: 270-360 s an epoch), and
+                                   # its steps slowed from 5.0 to 8.1 s, not traced. So the budget cut epoch 4 and it kept
+                                   # epoch 3 (330 steps): 0.877 / 0.862, below the shipped checkpoint's 0.907 / 0.892
+                                   # at two views. Not shipped.
 lr: 0.001                         # [R] MinkLoc3Dv2: Adam 1e-3, weight decay 1e-4
 weight_decay: 0.0001
 time_budget_min: 60
