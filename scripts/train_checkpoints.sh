@@ -3,7 +3,8 @@
 # only), then copy <model>.pt and its sidecar into checkpoints/. Resumable: run it again after a stop and each
 # training continues from OUT/<model>/state.pt. MODELS and OUT may be set in the environment. Each checkpoint is
 # the best validated epoch of its run (lpr train keeps it), at most time_budget_min of config/train/<model>.yaml;
-# validation runs at the node's yaw_views (config/<model>.yaml), so the sidecar's threshold is for the count the node uses.
+# validation runs at the node's yaw_views (config/<model>.yaml), or at the training config's validation_yaw_views and
+# then lpr train calibrates the kept checkpoint for the node's count: the sidecar has a threshold for the count the node uses.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 LPR=${LPR:-.venv/bin/lpr}

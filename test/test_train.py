@@ -117,6 +117,44 @@ def test_train_stops_when_validation_has_not_improved_for_patience_epochs(tiny_c
     assert json.loads((out / "gcp_net.pt.json").read_text())["training"]["epochs"] == 1
 
 
+def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nodes_views_and_logs_each_step(
+        tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from lpr_core.detector import distance_threshold
+
+    tiny_config.write_text(yaml.safe_dump({**TINY, "validation_yaw_views": 1}))  # gcp_net's node runs at 2 views
+    out = tmp_path / "run"
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
+                 "--threads", "1"]) == 0
+    assert "calibrated for the node's yaw_views 2: distance_threshold" in capsys.readouterr().out
+    sidecar = json.loads((out / "gcp_net.pt.json").read_text())
+    assert sidecar["yaw_views"] == 1  # the training's validation, and so its distance_threshold, was at one view
+    assert set(sidecar["distance_thresholds"]) == {"2"} and sidecar["distance_thresholds"]["2"] > 0
+    assert "(after training: validated at yaw_views 1)" in sidecar["calibration"]["2"]["command"]
+    rows = _log(out)
+    best = int(sidecar["training"]["epochs"])
+    assert sidecar["metrics"]["val_f1_max"] == pytest.approx(float(rows[best]["val_f1_max"]))
+    config = load_detector_config(None, "gcp_net", {"checkpoint": str(out / "gcp_net.pt")})
+    assert config.yaw_views == 2  # the node's default, which takes the threshold calibrated for it
+    assert distance_threshold(config, load_model(config, warn=lambda t: None)) == sidecar["distance_thresholds"]["2"]
+
+    steps = list(csv.DictReader((out / "steps.csv").open()))
+    assert [(int(r["epoch"]), int(r["step"])) for r in steps] == [(1, 1), (1, 2), (2, 3), (2, 4)]
+    assert all(float(r["wall_s"]) > 0 and float(r["cpu_s"]) > 0 and float(r["rss_mib"]) > 100 for r in steps)
+    assert all(np.isfinite(float(r["loss"])) for r in steps)
+
+    # a resumed run appends its steps, and does not calibrate again a checkpoint that already has the threshold
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
+                 "--threads", "1", "--epochs", "3"]) == 0
+    steps = list(csv.DictReader((out / "steps.csv").open()))
+    assert [int(r["step"]) for r in steps] == [1, 2, 3, 4, 5, 6]
+    after = json.loads((out / "gcp_net.pt.json").read_text())
+    if after["training"]["epochs"] == best:  # epoch 3 did not beat the kept one: nothing to calibrate
+        assert after["calibration"] == sidecar["calibration"]
+    else:  # a new best is a new checkpoint, calibrated afresh
+        assert after["calibration"]["2"]["date"] >= sidecar["calibration"]["2"]["date"]
+    assert set(after["distance_thresholds"]) == {"2"}
+
+
 def test_lpr_calibrate_records_a_threshold_per_yaw_views_that_the_node_takes(tiny_config: Path, tmp_path: Path,
                                                                              capsys: pytest.CaptureFixture) -> None:
     from lpr_core.detector import distance_threshold

@@ -41,6 +41,8 @@ class TrainConfig:
     patience: int = 0  # stop when this many validated epochs in a row did not beat the best one (0: run all epochs)
     num_threads: int = 2
     validation_window_s: float = 10.0  # loop-closure validation: matches older than this
+    validation_yaw_views: int = 0  # validate each epoch at this many views (0: the node's yaw_views); when it differs,
+    # the kept checkpoint is calibrated for the node's count at the end (one validation instead of one an epoch)
     multistage_chunk: int = 0  # > 0: embed without grad, then backprop in chunks of this many clouds (MinkLoc3Dv2)
     freeze_batchnorm: bool = False  # train with every BatchNorm in eval mode (its initial statistics): for a network
     # whose batch statistics drown the place signal at batch 16 (MPOE-Net: positives as far apart as negatives)
@@ -53,6 +55,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.loss.name not in LOSSES:
             raise ConfigError(f"loss.name must be one of {', '.join(LOSSES)}, not {self.loss.name!r}")
+        if self.validation_yaw_views < 0:
+            raise ConfigError(f"validation_yaw_views must be >= 0 (0: the node's yaw_views), got {self.validation_yaw_views}")
         if self.patience < 0:
             raise ConfigError(f"patience must be >= 0 (0: no early stop), got {self.patience}")
         if self.batch_size < 2 or self.epochs < 1:

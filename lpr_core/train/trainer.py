@@ -9,12 +9,16 @@ the loss keeps falling after a model stops generalising. OUT/state.pt is the las
 (Ctrl-C, the time budget, a crash) resumes from OUT/state.pt at its next start with the same command. The time budget
 counts training steps and each epoch's validation (not the sample preparation before them). Inputs go through the
 model's own prepare() and to_tensors(), exactly as at inference; prepared samples are cached on disk.
+Validation runs at the node's yaw_views, or at config.validation_yaw_views, and then the kept checkpoint is
+calibrated for the node's count at the end (lpr_core.train.calibrate). OUT/steps.csv logs every training step's
+wall and CPU seconds, loss and resident memory.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 import time
@@ -40,6 +44,7 @@ from lpr_core.train.losses import compute_loss
 
 LOG_FIELDS = ("epoch", "step", "seconds", "train_loss", "active", "pos_d", "neg_d", "val_recall_at_1", "val_f1_max",
               "val_threshold")
+STEP_FIELDS = ("epoch", "step", "wall_s", "cpu_s", "loss", "rss_mib")  # OUT/steps.csv: one row a training step
 
 
 @dataclass
@@ -50,11 +55,14 @@ class TrainResult:
     wall_s: float
     validation: dict[str, float] = field(default_factory=dict)  # of the checkpoint: the best validated epoch
     best_epoch: int = 0  # 0: no epoch finished yet
+    calibrated: dict[int, dict[str, float]] = field(default_factory=dict)  # the node's yaw_views, when validated at others
 
 
 def build_model(config: TrainConfig, params_file: str | None = None) -> TorchDescriptorModel:
-    """The untrained network exactly as the node builds it (config/<model>.yaml, or a params file)."""
-    detector = load_detector_config(params_file, config.model, {"checkpoint": "none", "distance_threshold": 1.0})
+    """The untrained network exactly as the node builds it (config/<model>.yaml, or a params file), with the
+    yaw_views it validates at (config.validation_yaw_views, or the node's)."""
+    views = {"yaw_views": config.validation_yaw_views} if config.validation_yaw_views else {}
+    detector = load_detector_config(params_file, config.model, {"checkpoint": "none", "distance_threshold": 1.0, **views})
     model = load_model(detector, warn=lambda text: None)
     if not isinstance(model, TorchDescriptorModel):
         raise ValueError(f"model {config.model} is training-free")
@@ -152,12 +160,14 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         stats: dict[str, list[float]] = {"active": [], "pos_d": [], "neg_d": []}
         out_of_time = False
         epoch_started = time.monotonic()
+        step_log = _StepLog(out / "steps.csv")
         for batch in bar:
             prepared = [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
                         for s in (index.samples[i] for i in batch)]
             positive, negative = (torch.from_numpy(m).to(model.torch_device) for m in index.pair_masks(batch))
             loss, info = _step(model, optimiser, prepared, positive, negative, config)
             losses.append(loss)
+            step_log.write(epoch + 1, step + 1, loss)
             for k in stats:
                 stats[k].append(info[k])
             step += 1
@@ -170,6 +180,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
                 out_of_time = True
                 break
         bar.close()
+        step_log.close()
         if out_of_time:
             print(f"time budget of {config.time_budget_min:g} min reached in epoch {epoch + 1}: keeping the checkpoint of "
                   f"epoch {epoch}", file=sys.stderr)
@@ -195,8 +206,58 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         print(f"epoch {epoch}: loss {row['train_loss']:.4f}, validation recall@1 {figures['val_recall_at_1']:.3f}, "
               f"F1max {figures['val_f1_max']:.3f} (best: epoch {best_epoch}; {validation_started - epoch_started:.0f} s "
               f"training, {validation_s:.0f} s validation)", file=sys.stderr)
-    return TrainResult(out / f"{config.model}.pt", epoch, step, elapsed_before + time.monotonic() - started, validation,
-                       best_epoch)
+    wall_s = elapsed_before + time.monotonic() - started
+    calibrated = _calibrate_for_node(config, out, params_file, command, cache_root) if best_epoch else {}
+    return TrainResult(out / f"{config.model}.pt", epoch, step, wall_s, validation, best_epoch, calibrated)
+
+
+def _calibrate_for_node(config: TrainConfig, out: Path, params_file: str | None, command: str,
+                        cache_root: Path | None) -> dict[int, dict[str, float]]:
+    """Validated at other yaw_views than the node's: the kept checkpoint's threshold for the node's count (as
+    `lpr calibrate` records it), unless its sidecar has one. Not in the time budget: one validation a run."""
+    node_views = load_detector_config(params_file, config.model, {"checkpoint": "none", "distance_threshold": 1.0}).yaw_views
+    checkpoint = out / f"{config.model}.pt"
+    if not Path(f"{checkpoint}.json").is_file():
+        return {}
+    sidecar = json.loads(Path(f"{checkpoint}.json").read_text())
+    if node_views == int(sidecar.get("yaw_views", 1)) or str(node_views) in (sidecar.get("distance_thresholds") or {}):
+        return {}
+    from lpr_core.train.calibrate import calibrate  # it validates with this module's validate()
+
+    print(f"calibrating {checkpoint} for the node's yaw_views {node_views}", file=sys.stderr)
+    return calibrate(config, str(checkpoint), [node_views], params_file=params_file,
+                     command=f"{command} (after training: validated at yaw_views {sidecar.get('yaw_views', 1)})",
+                     cache_root=cache_root)
+
+
+class _StepLog:
+    """Appends one row a training step to OUT/steps.csv: its wall and process CPU seconds (all threads: CPU well
+    below threads x wall means the cores were taken by something else), the loss and the resident memory."""
+
+    def __init__(self, path: Path) -> None:
+        new = not path.is_file()
+        self._file = path.open("a", encoding="utf-8")
+        if new:
+            self._file.write(",".join(STEP_FIELDS) + "\n")
+        self._wall, self._cpu = time.monotonic(), time.process_time()
+
+    def write(self, epoch: int, step: int, loss: float) -> None:
+        wall, cpu = time.monotonic(), time.process_time()
+        self._file.write(f"{epoch},{step},{wall - self._wall:.3f},{cpu - self._cpu:.3f},{loss:.6g},{_rss_mib():.0f}\n")
+        self._file.flush()
+        self._wall, self._cpu = wall, cpu
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _rss_mib() -> float:
+    """This process's resident memory now (Linux /proc; NaN elsewhere)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress: bool) -> None:

@@ -4,7 +4,7 @@ Trains a learned model with the settings of config/train/<model>.yaml (or --conf
 (default: the config's simulated drives), validating every epoch on held-out data. Resumable: run the same
 command again after a stop and it continues from DIR/state.pt. Writes DIR/<model>.pt (+ .json sidecar with the
 command, commit, data, steps, seed, wall time, validation figures and the calibrated distance_threshold),
-DIR/log.csv and DIR/curves.png.
+DIR/log.csv (an epoch a row), DIR/steps.csv (a step a row: wall and CPU seconds, loss, memory) and DIR/curves.png.
 """
 
 from __future__ import annotations
@@ -59,4 +59,7 @@ def run(args: argparse.Namespace) -> int:
     figures = ", ".join(f"{k} {v:.3f}" for k, v in result.validation.items())
     print(f"trained {args.model}: {result.epochs_done} epochs, {result.steps} steps in {result.wall_s / 60:.1f} min; "
           f"checkpoint {result.checkpoint} (epoch {result.best_epoch}, the best validated: {figures or 'none'})")
+    for views, calibrated in result.calibrated.items():
+        print(f"calibrated for the node's yaw_views {views}: distance_threshold {calibrated['val_threshold']:.6g} "
+              f"(validation recall@1 {calibrated['val_recall_at_1']:.3f}, F1max {calibrated['val_f1_max']:.3f})")
     return 0
