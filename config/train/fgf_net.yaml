@@ -30,5 +30,8 @@ weight_decay: 0.0001
 time_budget_min: 60
 patience: 3                       # stop three validated epochs after the best
 validation_window_s: 10.0
+validation_yaw_views: 1           # validate each epoch at one view, as the shipped run did (config/fgf_net.yaml had
+                                  # yaw_views 1 then); the kept checkpoint is then calibrated for the node's two views
+                                  # once, at the end: a two-view validation every epoch cost 270-360 s (0fa0eab's run)
 loss: {name: truncated_smooth_ap, tau: 0.01, positives_per_query: 4}   # [P, R MinkLoc3Dv2]
 augment: {rotation_deg: 180.0}    # full yaw: reverse revisits
