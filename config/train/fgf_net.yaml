@@ -25,6 +25,9 @@ steps_per_epoch: 60                # a checkpoint and a validation every 60 step
                                    # its steps slowed from 5.0 to 8.1 s, not traced. So the budget cut epoch 4 and it kept
                                    # epoch 3 (330 steps): 0.877 / 0.862, below the shipped checkpoint's 0.907 / 0.892
                                    # at two views. Not shipped.
+                                   # Re-run of this config (4db4ee7, validation at one view): 517 steps in the budget,
+                                   # kept epoch 7 (420 steps): 0.866 / 0.835, at two views 0.883 / 0.856; the shipped
+                                   # checkpoint's 0.884 / 0.874 and 0.907 / 0.892 stay. No step slowdown (steps.csv).
 lr: 0.001                         # [R] MinkLoc3Dv2: Adam 1e-3, weight decay 1e-4
 weight_decay: 0.0001
 time_budget_min: 60

@@ -182,8 +182,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         bar.close()
         step_log.close()
         if out_of_time:
-            print(f"time budget of {config.time_budget_min:g} min reached in epoch {epoch + 1}: keeping the checkpoint of "
-                  f"epoch {epoch}", file=sys.stderr)
+            print(f"time budget of {config.time_budget_min:g} min reached in epoch {epoch + 1} (state.pt: epoch {epoch}); "
+                  f"the checkpoint is the best validated, epoch {best_epoch}", file=sys.stderr)
             break
         scheduler.step()
         epoch += 1
