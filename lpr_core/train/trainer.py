@@ -37,7 +37,7 @@ from lpr_core.datasets.mining import PlaceIndex
 from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import DescriptorModel, load_model
-from lpr_core.models.torch_model import TorchDescriptorModel
+from lpr_core.models.torch_model import TorchDescriptorModel, read_sidecar
 from lpr_core.train.augment import augment
 from lpr_core.train.config import TrainConfig
 from lpr_core.train.losses import compute_loss
@@ -217,9 +217,9 @@ def _calibrate_for_node(config: TrainConfig, out: Path, params_file: str | None,
     `lpr calibrate` records it), unless its sidecar has one. Not in the time budget: one validation a run."""
     node_views = load_detector_config(params_file, config.model, {"checkpoint": "none", "distance_threshold": 1.0}).yaw_views
     checkpoint = out / f"{config.model}.pt"
-    if not Path(f"{checkpoint}.json").is_file():
+    if not checkpoint.is_file():
         return {}
-    sidecar = json.loads(Path(f"{checkpoint}.json").read_text())
+    sidecar = read_sidecar(str(checkpoint))  # refuses a missing or corrupt sidecar by name
     if node_views == int(sidecar.get("yaw_views", 1)) or str(node_views) in (sidecar.get("distance_thresholds") or {}):
         return {}
     from lpr_core.train.calibrate import calibrate  # it validates with this module's validate()
