@@ -150,8 +150,7 @@ def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nod
     after = json.loads((out / "gcp_net.pt.json").read_text())
     if after["training"]["epochs"] == best:  # epoch 3 did not beat the kept one: nothing to calibrate
         assert after["calibration"] == sidecar["calibration"]
-    else:  # a new best is a new checkpoint, calibrated afresh
-        assert after["calibration"]["2"]["date"] >= sidecar["calibration"]["2"]["date"]
+    # a new best is a new sidecar, written without distance_thresholds: the node's one is there only if calibrated afresh
     assert set(after["distance_thresholds"]) == {"2"}
 
 

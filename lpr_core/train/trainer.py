@@ -37,7 +37,7 @@ from lpr_core.datasets.mining import PlaceIndex
 from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import DescriptorModel, load_model
-from lpr_core.models.torch_model import TorchDescriptorModel, read_sidecar
+from lpr_core.models.torch_model import TorchDescriptorModel
 from lpr_core.train.augment import augment
 from lpr_core.train.config import TrainConfig
 from lpr_core.train.losses import compute_loss
@@ -215,18 +215,20 @@ def _calibrate_for_node(config: TrainConfig, out: Path, params_file: str | None,
                         cache_root: Path | None) -> dict[int, dict[str, float]]:
     """Validated at other yaw_views than the node's: the kept checkpoint's threshold for the node's count (as
     `lpr calibrate` records it), unless its sidecar has one. Not in the time budget: one validation a run."""
-    node_views = load_detector_config(params_file, config.model, {"checkpoint": "none", "distance_threshold": 1.0}).yaw_views
     checkpoint = out / f"{config.model}.pt"
     if not checkpoint.is_file():
         return {}
-    sidecar = read_sidecar(str(checkpoint))  # refuses a missing or corrupt sidecar by name
-    if node_views == int(sidecar.get("yaw_views", 1)) or str(node_views) in (sidecar.get("distance_thresholds") or {}):
-        return {}
+    detector = load_detector_config(params_file, config.model, {"checkpoint": str(checkpoint), "distance_threshold": 1.0})
+    if config.validation_yaw_views in (0, detector.yaw_views):
+        return {}  # validated at the node's count: the training's threshold is the node's
+    node_model = load_model(detector, warn=lambda text: None)  # refuses a missing or corrupt sidecar by name
+    if isinstance(node_model, TorchDescriptorModel) and node_model.calibrated_threshold is not None:
+        return {}  # a resumed run whose kept checkpoint was calibrated already
     from lpr_core.train.calibrate import calibrate  # it validates with this module's validate()
 
-    print(f"calibrating {checkpoint} for the node's yaw_views {node_views}", file=sys.stderr)
-    return calibrate(config, str(checkpoint), [node_views], params_file=params_file,
-                     command=f"{command} (after training: validated at yaw_views {sidecar.get('yaw_views', 1)})",
+    print(f"calibrating {checkpoint} for the node's yaw_views {detector.yaw_views}", file=sys.stderr)
+    return calibrate(config, str(checkpoint), [detector.yaw_views], params_file=params_file,
+                     command=f"{command} (after training: validated at yaw_views {config.validation_yaw_views})",
                      cache_root=cache_root)
 
 
