@@ -749,7 +749,8 @@ def test_leftovers_of_an_interrupted_save_are_ignored_by_load_and_removed_by_ope
 @pytest.mark.slow
 def test_kill_9_at_random_moments_during_saves_never_loses_a_completed_save(tmp_path: Path) -> None:
     """A real child process saving over and over (a segment of keyframes with clouds each time, merges now and then),
-    SIGKILLed 20 times at random moments: the store loads every time with at least its last completed save."""
+    SIGKILLed 20 times at random moments, most of them timed to fall inside a save whatever this machine's speed: the
+    store loads every time with at least its last completed save."""
     runs = kill_during_saves(tmp_path / "soak.lprdb", runs=20, seed=3)
     assert all(r.loaded >= r.saved for r in runs), runs
     assert all(r.intact for r in runs), runs  # sampled keyframes and the newest are exactly what the child added

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import shutil
 import signal
 import subprocess
@@ -356,7 +357,12 @@ def _save_forever(path: str) -> None:
 
 
 def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 0.5) -> list[KillRun]:
-    """SIGKILL a saving child `runs` times at random moments; after each, load and open the store at `path`."""
+    """SIGKILL a saving child `runs` times; after each, load and open the store at `path`.
+
+    A quarter of the kills come at a random moment up to `max_wait_s` after the child opened the store (before its
+    first save, in one, or between two); the rest at a random moment inside a save, timed from the child's own report
+    of its previous save's duration, so that how many kills land mid-save does not depend on this machine's speed.
+    """
     rng = np.random.default_rng(seed)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     results = []
@@ -364,21 +370,27 @@ def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 
         child = subprocess.Popen([sys.executable, "-m", "lpr_ros.benchmarks.database", "save-forever", str(path)],
                                  cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, text=True)
         lines: list[str] = []
-        opened = threading.Event()
+        said: queue.Queue[tuple[float, str]] = queue.Queue()
 
-        def read(out=child.stdout, lines=lines, opened=opened) -> None:
+        def read(out=child.stdout, lines=lines, said=said) -> None:
             for line in out:
                 lines.append(line.strip())
-                opened.set()
+                said.put((time.perf_counter(), line.strip()))
 
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
-        if not opened.wait(timeout=120):
-            child.kill()
-            raise RuntimeError(f"the saving child did not open {path} within 120 s")
-        time.sleep(float(rng.uniform(0, max_wait_s)))
-        child.send_signal(signal.SIGKILL)
-        child.wait()
+        try:
+            _wait_for(said, "opened", path)
+            if rng.random() < 0.25:
+                time.sleep(float(rng.uniform(0, max_wait_s)))
+            else:
+                started = _wait_for(said, "saving", path)
+                save_s = _wait_for(said, "saved", path) - started
+                _wait_for(said, "saving", path)
+                time.sleep(float(rng.uniform(0, 0.9 * save_s)))
+        finally:
+            child.send_signal(signal.SIGKILL)
+            child.wait()
         reader.join(timeout=10)
         saved = max(int(line.split()[1]) for line in lines if line.startswith(("saved", "opened")))
         t0 = time.perf_counter()
@@ -393,6 +405,19 @@ def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 
         results.append(KillRun(saved, loaded, lines[-1] == "saving", leftovers, all(_soak_intact(db, i) for i in sample),
                                load_s))
     return results
+
+
+def _wait_for(said: queue.Queue[tuple[float, str]], word: str, path: Path, timeout_s: float = 120.0) -> float:
+    """When the saving child next said a line starting with `word`; an error naming the store if it did not in time."""
+    deadline = time.perf_counter() + timeout_s
+    while (left := deadline - time.perf_counter()) > 0:
+        try:
+            at, line = said.get(timeout=left)
+        except queue.Empty:
+            break
+        if line.startswith(word):
+            return at
+    raise RuntimeError(f"the child saving {path} did not say '{word}' within {timeout_s:.0f} s")
 
 
 def _leftovers(path: Path) -> int:
