@@ -117,39 +117,6 @@ def test_train_stops_when_validation_has_not_improved_for_patience_epochs(tiny_c
     assert json.loads((out / "gcp_net.pt.json").read_text())["training"]["epochs"] == 1
 
 
-def test_frozen_batchnorm_trains_with_statistics_estimated_on_training_batches_not_its_initial_ones(
-        tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    import torch
-
-    from lpr_core.errors import ConfigError
-    from lpr_core.train.config import load_train_config
-
-    estimated = {**TINY, "lr": 0.0, "freeze_batchnorm": True, "batchnorm_statistics_batches": 2}
-    tiny_config.write_text(yaml.safe_dump(estimated))
-    out = tmp_path / "run"
-    command = ["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
-               "--threads", "1"]
-    assert main(command) == 0
-    assert "BatchNorm statistics from 2 training batches, frozen: validation recall@1" in capsys.readouterr().err
-
-    def norms(state: dict) -> dict[str, torch.Tensor]:
-        return {k: v for k, v in state.items() if k.endswith(("running_mean", "running_var", "num_batches_tracked"))}
-
-    kept = norms(torch.load(out / "gcp_net.pt", weights_only=True))
-    assert kept and all(int(v) > 0 for k, v in kept.items() if k.endswith("num_batches_tracked"))
-    means = [v for k, v in kept.items() if k.endswith("running_mean")]
-    assert any(v.abs().max() > 1e-3 for v in means)  # not the initial mean 0 ...
-    assert any((v - 1).abs().max() > 1e-3 for k, v in kept.items() if k.endswith("running_var"))  # ... nor variance 1
-    assert main([*command[:-2], "--epochs", "3", "--threads", "1"]) == 0  # resumed: no second estimation
-    assert "BatchNorm statistics" not in capsys.readouterr().err
-    last = norms(torch.load(out / "state.pt", weights_only=True)["network"])
-    assert all(torch.equal(last[k], v) for k, v in kept.items())  # frozen through the epochs, and kept on resume
-    node = load_model(load_detector_config(None, "gcp_net", {"checkpoint": str(out / "gcp_net.pt")}), warn=lambda t: None)
-    assert all(torch.equal(norms(node.network.state_dict())[k], v) for k, v in kept.items())  # what the node runs
-    with pytest.raises(ConfigError, match="batchnorm_statistics_batches needs freeze_batchnorm: true"):
-        load_train_config("gcp_net", tiny_config, {"freeze_batchnorm": False})
-
-
 def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nodes_views_and_logs_each_step(
         tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from lpr_core.detector import distance_threshold

@@ -46,8 +46,6 @@ class TrainConfig:
     multistage_chunk: int = 0  # > 0: embed without grad, then backprop in chunks of this many clouds (MinkLoc3Dv2)
     freeze_batchnorm: bool = False  # train with every BatchNorm in eval mode (its initial statistics): for a network
     # whose batch statistics drown the place signal at batch 16 (MPOE-Net: positives as far apart as negatives)
-    batchnorm_statistics_batches: int = 0  # with freeze_batchnorm: before the first step, re-estimate every BatchNorm's
-    # statistics as the average over this many training batches (augmented, no gradient), and freeze them there
     loss: LossConfig = field(default_factory=LossConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     sim: dict[str, Any] = field(default_factory=dict)  # options of sim: specs (scans, camera, randomize, spacing)
@@ -59,11 +57,6 @@ class TrainConfig:
             raise ConfigError(f"loss.name must be one of {', '.join(LOSSES)}, not {self.loss.name!r}")
         if self.validation_yaw_views < 0:
             raise ConfigError(f"validation_yaw_views must be >= 0 (0: the node's yaw_views), got {self.validation_yaw_views}")
-        if self.batchnorm_statistics_batches < 0:
-            raise ConfigError(f"batchnorm_statistics_batches must be >= 0, got {self.batchnorm_statistics_batches}")
-        if self.batchnorm_statistics_batches and not self.freeze_batchnorm:
-            raise ConfigError("batchnorm_statistics_batches needs freeze_batchnorm: true (in training mode every step "
-                              "replaces the statistics it would estimate)")
         if self.patience < 0:
             raise ConfigError(f"patience must be >= 0 (0: no early stop), got {self.patience}")
         if self.batch_size < 2 or self.epochs < 1:

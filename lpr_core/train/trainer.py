@@ -7,8 +7,7 @@ reaching it, which becomes the checkpoint's calibrated `distance_threshold`); th
 first (epoch 0 of the log). OUT/<model>.pt is the best validated epoch so far (by recall@1 + F1max), not the last:
 the loss keeps falling after a model stops generalising. OUT/state.pt is the last epoch, to resume. A run that is stopped
 (Ctrl-C, the time budget, a crash) resumes from OUT/state.pt at its next start with the same command. The time budget
-counts training steps and each epoch's validation (not the sample preparation before them, nor the estimation of
-frozen BatchNorm statistics with config.batchnorm_statistics_batches). Inputs go through the
+counts training steps and each epoch's validation (not the sample preparation before them). Inputs go through the
 model's own prepare() and to_tensors(), exactly as at inference; prepared samples are cached on disk.
 Validation runs at the node's yaw_views, or at config.validation_yaw_views, and then the kept checkpoint is
 calibrated for the node's count at the end (lpr_core.train.calibrate). OUT/steps.csv logs every training step's
@@ -141,11 +140,6 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         _append_log(out / "log.csv", {"epoch": 0, "step": 0, "seconds": 0.0, **untrained})
         print(f"untrained: validation recall@1 {untrained['val_recall_at_1']:.3f}, F1max {untrained['val_f1_max']:.3f}",
               file=sys.stderr)
-    if config.batchnorm_statistics_batches and not state_path.is_file():
-        _estimate_batchnorm(model, index, cache, config)
-        figures = validate(model, cache, val_seqs, config)
-        print(f"BatchNorm statistics from {config.batchnorm_statistics_batches} training batches, frozen: validation "
-              f"recall@1 {figures['val_recall_at_1']:.3f}, F1max {figures['val_f1_max']:.3f}", file=sys.stderr)
     started = time.monotonic()  # the time budget is training and each epoch's validation: preparing samples and
                                 # validating the untrained network before them are not in it
     best_epoch, validation = _best_validation(out)
@@ -330,28 +324,6 @@ def _train_mode(model: TorchDescriptorModel, config: TrainConfig) -> None:
         for module in model.network.modules():
             if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
                 module.eval()
-
-
-def _estimate_batchnorm(model: TorchDescriptorModel, index: PlaceIndex, cache: PreparedCache, config: TrainConfig) -> None:
-    """Every BatchNorm's running statistics replaced by their plain average over the first
-    config.batchnorm_statistics_batches training batches (augmented as in training, no gradient): what frozen
-    BatchNorm then trains with, instead of its initial mean 0 / variance 1. Its own seed: the epochs' batches stay."""
-    norms = [m for m in model.network.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    momenta = [m.momentum for m in norms]
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None  # a cumulative average over the batches, not an exponential one
-    model.network.train()
-    rng = np.random.default_rng([config.seed, 0, 1])  # not an epoch's ([seed, epoch])
-    batches = index.batches(config.batch_size, rng, config.pairs_per_anchor, config.one_sequence_batches)
-    with torch.no_grad():
-        for batch in batches[: config.batchnorm_statistics_batches]:
-            prepared = [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
-                        for s in (index.samples[i] for i in batch)]
-            model.embed(model.to_tensors(prepared))
-    for m, momentum in zip(norms, momenta, strict=True):
-        m.momentum = momentum
-    _train_mode(model, config)
 
 
 def _finite_mean(values: list[float]) -> float:
