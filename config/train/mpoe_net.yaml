@@ -5,6 +5,9 @@ model: mpoe_net
 data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:104:os128", "sim:105:vlp16",
        "sim:106:hdl64", "sim:107:os128", "sim:108:vlp16", "sim:109:hdl64", "sim:110:os128", "sim:111:vlp16"]
                                   # twelve worlds of 300 scans: on four of 500, validation peaked after 40 steps
+                                  # Tried: frozen BatchNorm statistics estimated on 16 training batches (a9707ad,
+                                  # reverted): validation from 0.180 / 0.110 (untrained 0.435 / 0.364), collapsed
+                                  # to loss 0.700 at lr 5e-4 and 1e-4 (README, Training and evaluation).
                                   # Tried: FGF-Net's 24 drives, validated on 901 + 904 at one view: untrained 0.642 /
                                   # 0.632, best epoch (1) 0.533 / 0.453, then falling; loss stuck at 0.700 (the margins'
                                   # sum: positive and negative distances equal). Not shipped.
