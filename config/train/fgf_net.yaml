@@ -18,7 +18,8 @@ negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 3                # four views of each place per batch: Smooth-AP ranks several positives
 one_sequence_batches: true        # [C] negatives from the same drive, not other drives (sensor, mount): see mpoe_net.yaml
-epochs: 20
+epochs: 20                        # the cosine schedule's length too; annealed over the 8 the budget reaches
+                                  # instead, it validated higher in epochs 3-6 but not at the end (README)
 steps_per_epoch: 60                # a checkpoint and a validation every 60 steps
                                    # Tried (commit 0fa0eab): 4 epochs of 110 steps, so that the cosine rate anneals within
                                    # the budget. Validated at the node's two views (901 + 904: 270-360 s an epoch), and
