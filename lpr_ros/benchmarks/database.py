@@ -376,6 +376,7 @@ def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 
             for line in out:
                 lines.append(line.strip())
                 said.put((time.perf_counter(), line.strip()))
+            said.put((time.perf_counter(), ""))  # the child's output ended: it exited
 
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
@@ -408,13 +409,16 @@ def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 
 
 
 def _wait_for(said: queue.Queue[tuple[float, str]], word: str, path: Path, timeout_s: float = 120.0) -> float:
-    """When the saving child next said a line starting with `word`; an error naming the store if it did not in time."""
+    """When the saving child next said a line starting with `word`; an error naming the store if it exited first or
+    did not say it in time."""
     deadline = time.perf_counter() + timeout_s
     while (left := deadline - time.perf_counter()) > 0:
         try:
             at, line = said.get(timeout=left)
         except queue.Empty:
             break
+        if not line:
+            raise RuntimeError(f"the child saving {path} exited before it said '{word}'")
         if line.startswith(word):
             return at
     raise RuntimeError(f"the child saving {path} did not say '{word}' within {timeout_s:.0f} s")
