@@ -370,13 +370,13 @@ def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 
         child = subprocess.Popen([sys.executable, "-m", "lpr_ros.benchmarks.database", "save-forever", str(path)],
                                  cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, text=True)
         lines: list[str] = []
-        said: queue.Queue[tuple[float, str]] = queue.Queue()
+        said: queue.Queue[tuple[float, str | None]] = queue.Queue()
 
         def read(out=child.stdout, lines=lines, said=said) -> None:
             for line in out:
                 lines.append(line.strip())
                 said.put((time.perf_counter(), line.strip()))
-            said.put((time.perf_counter(), ""))  # the child's output ended: it exited
+            said.put((time.perf_counter(), None))  # the child's output ended: it exited
 
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
@@ -408,7 +408,7 @@ def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 
     return results
 
 
-def _wait_for(said: queue.Queue[tuple[float, str]], word: str, path: Path, timeout_s: float = 120.0) -> float:
+def _wait_for(said: queue.Queue[tuple[float, str | None]], word: str, path: Path, timeout_s: float = 120.0) -> float:
     """When the saving child next said a line starting with `word`; an error naming the store if it exited first or
     did not say it in time."""
     deadline = time.perf_counter() + timeout_s
@@ -417,7 +417,7 @@ def _wait_for(said: queue.Queue[tuple[float, str]], word: str, path: Path, timeo
             at, line = said.get(timeout=left)
         except queue.Empty:
             break
-        if not line:
+        if line is None:
             raise RuntimeError(f"the child saving {path} exited before it said '{word}'")
         if line.startswith(word):
             return at
