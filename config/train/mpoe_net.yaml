@@ -8,6 +8,8 @@ data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:
                                   # Tried: frozen BatchNorm statistics estimated on 16 training batches (a9707ad,
                                   # reverted): validation from 0.180 / 0.110 (untrained 0.435 / 0.364), collapsed
                                   # to loss 0.700 at lr 5e-4 and 1e-4 (README, Training and evaluation).
+                                  # Tried: no rotation or flips: loss 0.696, validation 0.410 / 0.256, 0.400 / 0.266
+                                  # in epochs 1-2 (untrained 0.435 / 0.364 at one view). Not the fix either.
                                   # Tried: FGF-Net's 24 drives, validated on 901 + 904 at one view: untrained 0.642 /
                                   # 0.632, best epoch (1) 0.533 / 0.453, then falling; loss stuck at 0.700 (the margins'
                                   # sum: positive and negative distances equal). Not shipped.
