@@ -18,7 +18,8 @@
                                     # 10: the descriptor ranks the top_k candidates and ICP decides
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
-    yaw_views: 2                    # the descriptor summed over the scan turned 0 and 180 deg (reverse revisits), 2 passes:
+    yaw_views: 0                    # 0: 2 for a sensor seeing >= 180 deg of azimuth, else 1 (at the first keyframe).
+                                    # 2: the descriptor summed over the scan turned 0 and 180 deg (reverse revisits), 2 passes:
                                     # on validation worlds 901 + 904 recall@1 / F1max 0.907 / 0.892 vs 0.884 / 0.874 at 1.
                                     # A narrow field of view (Livox Avia, 70 deg) turned 180 deg sees another scene: 1
                                     # there (hku_mb without odometry: 29 true / 23 false loops at 2, 29 / 13 at 1)

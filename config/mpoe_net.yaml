@@ -20,7 +20,8 @@
                                     # 10: the descriptor ranks the top_k candidates and ICP decides
     exclusion_window_s: 30.0        # only keyframes older than this (message stamps) can match
     top_k: 3                        # descriptor candidates per query scan, verified best first until one is accepted
-    yaw_views: 2                    # [C] the descriptor summed over the scan turned 0 and 180 deg: reverse revisits match
+    yaw_views: 0                    # 0: 2 for a sensor seeing >= 180 deg of azimuth, else 1 (at the first keyframe).
+                                    # [C] 2: the descriptor summed over the scan turned 0 and 180 deg: reverse revisits match
                                     # (validation recall@1 0.565 -> 0.595, F1max 0.349 -> 0.390) on world 901; 2 network passes a scan
     keyframe_every_n: 1             # without odometry, every n-th scan becomes a keyframe
     keyframe_distance_m: 1.0        # with odometry: a keyframe after this much travel (LIO-SAM, hdl_graph_slam: 1-2 m) ...

@@ -56,7 +56,8 @@ class DetectorConfig:
     lidar_extrinsic: tuple[float, ...] = ()  # LiDAR pose in the odometry's child frame (x y z roll pitch yaw; () = identity)
     verification: Literal["icp", "none"] = "icp"  # geometric verification of candidates against stored keyframe clouds
     max_loop_rate_hz: float = 1.0  # at most this many accepted loops per second of message time (LIO-SAM takes 1/s; 0: no limit)
-    yaw_views: int = 1  # learned models: descriptor summed over the scan turned by k*360/yaw_views deg (2: reverse revisits)
+    yaw_views: int = 1  # learned models: descriptor summed over the scan turned by k*360/yaw_views deg (2: reverse revisits;
+    # 0: 2 for a sensor that sees >= 180 deg of azimuth, else 1, chosen at the first keyframe or by a saved database)
     novelty_threshold: float = 0.0  # without odometry: a scan this close (descriptor distance) to the last keyframe is not one
     odometry_drift: float = 0.05  # with odometry: a loop may put two keyframes this fraction of the distance driven ...
     odometry_slack_m: float = 5.0  # ... plus this away from where odometry puts them (0 drift: no check)
@@ -114,8 +115,8 @@ class DetectorConfig:
             raise ConfigError("keyframe_distance_m, keyframe_rotation_deg and autosave_period_s must be >= 0")
         if self.database_index not in ("kdtree", "scan"):
             raise ConfigError(f"database_index must be kdtree or scan, not {self.database_index!r}")
-        if not 1 <= self.yaw_views <= 8:
-            raise ConfigError(f"yaw_views must be 1 to 8 (got {self.yaw_views})")
+        if not 0 <= self.yaw_views <= 8:
+            raise ConfigError(f"yaw_views must be 1 to 8, or 0 to choose by the sensor's field of view (got {self.yaw_views})")
         if self.yaw_views > 1 and (not learned or cls.needs_camera):
             why = "it sees only the camera's field of view" if cls.needs_camera else "it is training-free"
             raise ConfigError(f"yaw_views {self.yaw_views} does not apply to model {self.model} ({why}): set yaw_views: 1")

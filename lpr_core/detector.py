@@ -18,17 +18,17 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from lpr_core.config import DetectorConfig
-from lpr_core.database import DatabaseSchema, KeyframeDatabase, open_database
+from lpr_core.database import DatabaseSchema, KeyframeDatabase, SchemaMismatchError, open_database
 from lpr_core.errors import ConfigError
 from lpr_core.geometry import azimuth_coverage_deg
 from lpr_core.loops import LoopCandidate
 from lpr_core.models import DescriptorModel, load_model
+from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, NARROW_FOV_DEG, views_for_field_of_view
 from lpr_core.queueing import PoseBuffer
 from lpr_core.scan import Scan
 
 Warn = Callable[[str], None]
 HELD = "held:"  # how the reason of a verified loop that loop_consistency held back begins
-NARROW_FOV_DEG = 180.0  # a sensor seeing less azimuth than this gains nothing from the scan turned 180 degrees
 
 
 @dataclass
@@ -80,6 +80,10 @@ def _stderr(text: str) -> None:
     print(f"warning: {text}", file=sys.stderr)
 
 
+def _note(text: str) -> None:
+    print(f"note: {text}", file=sys.stderr)
+
+
 def distance_threshold(config: DetectorConfig, model: DescriptorModel) -> float:
     """The threshold a candidate's descriptor distance must stay under: the configured one, or (0 configured)
     the one calibrated on validation data and recorded in the learned model's checkpoint."""
@@ -96,12 +100,12 @@ class LoopClosureDetector:
     """Keyframe database + model + preprocessing + verification, configured by one DetectorConfig."""
 
     def __init__(self, config: DetectorConfig, database: KeyframeDatabase | None = None,
-                 model: DescriptorModel | None = None, warn: Warn = _stderr) -> None:
+                 model: DescriptorModel | None = None, warn: Warn = _stderr, inform: Warn = _note) -> None:
         self.config = config
         self.model: DescriptorModel = load_model(config, warn) if model is None else model
-        self.warn = warn
+        self.warn, self.inform = warn, inform
         self._field_of_view_checked = False
-        self.threshold = distance_threshold(config, self.model)
+        self.threshold = self._threshold(config)
         self.policy = KeyframePolicy(config)
         self.verification = config.verification_config() if config.verification == "icp" else None
         self._last_descriptor: np.ndarray | None = None
@@ -112,18 +116,83 @@ class LoopClosureDetector:
         self._last_keyframe_pose: np.ndarray | None = None
         self._verified_loops: list[tuple[int, int, int]] = []  # (keyframe id, match id, match session), recent ones
         self.use_database(database if database is not None else KeyframeDatabase(self.schema(), index=config.database_index))
+        if self.views_pending and len(self.database):
+            self._take_views_of(self.database.schema)
 
     @classmethod
-    def open(cls, config: DetectorConfig, warn: Warn = _stderr) -> tuple[LoopClosureDetector, str | None]:
+    def open(cls, config: DetectorConfig, warn: Warn = _stderr, inform: Warn = _note) -> tuple[LoopClosureDetector, str | None]:
         """A detector with the database at config.database_path loaded (empty when the file does not exist).
         A corrupt file is moved aside and the detector starts empty: the returned note says so. A database of
-        another model or preprocessing raises DatabaseError rather than being discarded."""
-        detector = cls(config, warn=warn)
+        another model or preprocessing raises DatabaseError rather than being discarded. With yaw_views 0 a saved
+        database's keyframes say the count (the one they were described with); an empty one leaves it to the scans."""
+        detector = cls(config, warn=warn, inform=inform)
         if not config.database_path:
             return detector, None
-        database, note = open_database(config.database_path, detector.schema(), index=config.database_index)
+        if not detector.views_pending:
+            database, note = open_database(config.database_path, detector.schema(), index=config.database_index)
+        else:
+            database, note = detector._open_for_any_views(config.database_path)
         detector.use_database(database)
         return detector, note
+
+    @property
+    def views_pending(self) -> bool:
+        """yaw_views 0 (auto) and no scan or database has chosen the count yet."""
+        return getattr(self.model, "yaw_views", 1) == AUTO_VIEWS
+
+    def _threshold(self, config: DetectorConfig) -> float | None:
+        """distance_threshold for the model's yaw_views; while yaw_views 0 has not chosen yet, None once each count it
+        can choose has one (a ConfigError naming the count that has none, at start rather than at the first scan)."""
+        if not self.views_pending:
+            return distance_threshold(config, self.model)
+        for views in AUTO_VIEW_CHOICES:
+            self.model.set_yaw_views(views)  # type: ignore[attr-defined]
+            try:
+                distance_threshold(config, self.model)
+            except ConfigError as exc:
+                raise ConfigError(f"{exc} (yaw_views 0 may choose {views} views: `lpr calibrate --model "
+                                  f"{self.model.name} --yaw-views {views}` adds its threshold)") from None
+            finally:
+                self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
+        return None
+
+    def _settle_views(self, views: int, why: str) -> None:
+        """yaw_views 0 chose `views`: describe with it from now on, at its calibrated threshold."""
+        self.model.choose_yaw_views(views)  # type: ignore[attr-defined]
+        self.threshold = distance_threshold(self.config, self.model)
+        if not len(self.database):  # nothing described yet: the empty database takes the chosen count's schema
+            self.use_database(KeyframeDatabase(self.schema(), index=self.config.database_index))
+        self.inform(f"yaw_views 0 (auto) chose {views}: {why}")
+
+    def _take_views_of(self, schema: DatabaseSchema) -> None:
+        """yaw_views 0 and a database with keyframes: continue with the count they were described with."""
+        for views in AUTO_VIEW_CHOICES:
+            self.model.set_yaw_views(views)  # type: ignore[attr-defined]
+            if self.schema() == schema:
+                self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
+                self._settle_views(views, "the database's keyframes were described with it")
+                return
+        self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
+        raise SchemaMismatchError(f"the database was built by {schema.describe()}; this node runs {self.model.name} "
+                                  f"with yaw_views 0, which describes with {' or '.join(map(str, AUTO_VIEW_CHOICES))} views")
+
+    def _open_for_any_views(self, path: str) -> tuple[KeyframeDatabase, str | None]:
+        """open_database for yaw_views 0: the schema of whichever count the saved keyframes were described with."""
+        mismatch: SchemaMismatchError | None = None
+        for views in AUTO_VIEW_CHOICES:
+            self.model.set_yaw_views(views)  # type: ignore[attr-defined]
+            try:
+                database, note = open_database(path, self.schema(), index=self.config.database_index)
+            except SchemaMismatchError as exc:
+                mismatch = exc
+                continue
+            finally:
+                self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
+            if len(database):
+                self._settle_views(views, f"the keyframes in {path} were described with it")
+            return database, note
+        assert mismatch is not None
+        raise SchemaMismatchError(f"{mismatch} (yaw_views 0: tried {' and '.join(map(str, AUTO_VIEW_CHOICES))} views)")
 
     def use_database(self, database: KeyframeDatabase) -> None:
         """Match against (and add to) this database; keyframe ids continue after its largest."""
@@ -155,7 +224,7 @@ class LoopClosureDetector:
             changed.append("icp.voxel_size_m")
         if changed:
             raise ConfigError(f"{', '.join(changed)} cannot change while running: the keyframe database is built with them")
-        threshold = distance_threshold(config, self.model)
+        threshold = self._threshold(config)
         verification = config.verification_config() if config.verification == "icp" else None
         policy = KeyframePolicy(config)
         policy.count, policy.last_pose = self.policy.count, self.policy.last_pose
@@ -228,8 +297,20 @@ class LoopClosureDetector:
         result.keyframe_id = keyframe_id
         return result
 
+    def settle_views(self, points: np.ndarray) -> None:
+        """yaw_views 0 still to choose: choose the count by the field of view of a scan's points (sensor frame)."""
+        if self.views_pending:
+            seen = azimuth_coverage_deg(points)
+            views = views_for_field_of_view(seen)
+            self._settle_views(views, f"the sensor sees about {seen:.0f} degrees of azimuth "
+                                      f"({'at least' if views > 1 else 'less than'} {NARROW_FOV_DEG:g})")
+
     def _check_field_of_view(self, scan: Scan) -> None:
-        """Warn once, at the first keyframe, when yaw_views turns the scan of a narrow field of view sensor."""
+        """At the first keyframe: yaw_views 0 chooses the count by the sensor's field of view; a set count above 1
+        that turns the scan of a narrow field of view sensor gets a warning."""
+        if self.views_pending:
+            self.settle_views(scan.points)
+            return
         views = int(getattr(self.model, "yaw_views", 1))
         if views <= 1:
             return
@@ -237,7 +318,8 @@ class LoopClosureDetector:
         if seen < NARROW_FOV_DEG:
             self.warn(f"yaw_views {views}, but the sensor sees only about {seen:.0f} degrees of azimuth: the scan turned "
                       f"by {360 / views:g} degrees faces what it never sees and only adds look-alike matches; set "
-                      "yaw_views: 1 for this sensor (README, Loop closure on real data: the Livox Avia's hku_mb)")
+                      "yaw_views: 1 (or 0: chosen by the field of view) for this sensor (README, Loop closure on real "
+                      "data: the Livox Avia's hku_mb)")
 
     def start_new_session(self, stamp_ns: int) -> str:
         """The clock jumped back (a bag looped, sim time reset): what came before becomes an earlier session, so
@@ -335,9 +417,11 @@ class LoopClosureDetector:
         return offset, self.config.odometry_slack_m + self.config.odometry_drift * (self._travelled_m - driven)
 
     @property
-    def candidate_threshold(self) -> float:
+    def candidate_threshold(self) -> float | None:
         """The descriptor distance under which candidates are reported: distance_threshold, or with verification on
-        the looser candidate_threshold when it is set (ICP then decides)."""
+        the looser candidate_threshold when it is set (ICP then decides). None until yaw_views 0 has chosen."""
+        if self.threshold is None:
+            return None
         if self.verification is not None and self.config.candidate_threshold > 0:
             return max(self.config.candidate_threshold, self.threshold)
         return self.threshold

@@ -84,6 +84,11 @@ class PreparedScan:
     scale: float = 1.0
     offset: np.ndarray | None = None
 
+    def sensor_points(self) -> np.ndarray:
+        """The points in the sensor's frame and metres, as before normalisation."""
+        offset = 0.0 if self.offset is None else np.asarray(self.offset, np.float32)
+        return self.points * np.float32(self.scale) + offset
+
 
 def turned_about_sensor(scan: PreparedScan, yaw: float) -> PreparedScan:
     """The prepared scan as the sensor would see it turned by -yaw at the same place: its points turned by yaw

@@ -173,7 +173,7 @@ class LoopClosureCore:
     # -- configure / activate / deactivate / cleanup ----------------------------------------------------------
     def configure(self) -> None:
         """Load the model and the database (LprError when they cannot be), create the publishers and services."""
-        self.detector, note = LoopClosureDetector.open(self.config, warn=self.log.warning)
+        self.detector, note = LoopClosureDetector.open(self.config, warn=self.log.warning, inform=self.log.info)
         if note:
             self.log.warning(note)
         self.inputs = SensorInputs(self.config, self.detector.model.needs_camera)
@@ -195,7 +195,9 @@ class LoopClosureCore:
         """The start-up line: what runs, with which database (and listening where)."""
         camera = f", camera on {self.node.resolve_topic_name('image')}" if self.inputs.camera is not None else ""
         where = f"; listening on {self.node.resolve_topic_name('points')}{camera}" if listening else ""
-        return (f"model {self.config.model}, threshold {self.detector.threshold:g}, exclusion window "
+        threshold = self.detector.threshold
+        shown = f"{threshold:g}" if threshold is not None else "the one calibrated for the yaw_views the first keyframe chooses"
+        return (f"model {self.config.model}, threshold {shown}, exclusion window "
                 f"{self.config.exclusion_window_s} s, verification {self.config.verification}, database "
                 f"{self.database_path or '(in memory)'} with {len(self.detector.database)} keyframes{where}")
 

@@ -61,6 +61,9 @@ DESCRIPTIONS = {
     "loop_consistency": "without odometry, N > 0: a verified loop is published only when one of the N keyframes before "
                         "it also had one, to a match within N keyframes of it (0: off)",
     "device": "torch device of a learned model: cpu, cuda, cuda:0, ...",
+    "yaw_views": "learned models: the descriptor is summed over the scan turned by k x 360 / yaw_views degrees (2: "
+                 "reverse revisits describe alike); 0: chosen at the first keyframe, 2 for a sensor seeing at least 180 "
+                 "degrees of azimuth, else 1 (a saved database keeps the count its keyframes were described with)",
     "preprocessing.min_range_m": "drop points closer than this to the sensor",
     "preprocessing.max_range_m": "drop points farther than this (Scan Context: also its radius)",
     "preprocessing.ground_removal": "none, ransac (fit a plane) or band (drop points near the sensor's ground height)",
@@ -84,7 +87,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "loop_consistency": (0, 100),
     "exclusion_window_s": (0.0, 86400.0),
     "top_k": (1, 100),
-    "yaw_views": (1, 8),
+    "yaw_views": (0, 8),
     "keyframe_every_n": (1, 1000),
     "keyframe_distance_m": (0.0, 1000.0),
     "keyframe_rotation_deg": (0.0, 360.0),

@@ -45,7 +45,8 @@ def test_scan_context_closes_the_simulated_loop_without_false_loops_and_names_it
 @pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
 def test_a_learned_model_reports_the_threshold_calibrated_in_its_checkpoint() -> None:
     sidecar = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())
-    views = load_detector_config(model="fgf_net").yaw_views  # the threshold calibrated for the views it runs with
+    assert load_detector_config(model="fgf_net").yaw_views == 0  # chosen by the field of view: 2 for the simulated
+    views = 2  # spinning sensor, and the threshold calibrated for that count
     calibrated = (sidecar.get("distance_thresholds") or {}).get(str(views), sidecar["distance_threshold"])
     run = lpr(*LOOP, "--model", "fgf_net")
     assert run.returncode == 0, run.stderr

@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from lpr_core.config import load_detector_config
 from lpr_core.detector import LoopClosureDetector
+from lpr_core.errors import ConfigError
 from lpr_core.geometry import azimuth_coverage_deg
 from lpr_core.io.readers import read_kitti_bin, read_kitti_poses, read_pcd
 from lpr_core.queueing import PoseBuffer
 from lpr_core.scan import Scan
 
 SECOND = 1_000_000_000
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 def config(**overrides):
@@ -231,4 +237,75 @@ def test_yaw_views_on_a_narrow_field_of_view_sensor_warns_once_and_names_the_fix
     said = warnings(narrow, 2)
     assert len(said) == 1 and "yaw_views 2" in said[0] and "set yaw_views: 1" in said[0]  # once, not per scan
     assert len(warnings([at128], 2)) == 1
-    assert warnings(narrow, 1) == [] and warnings([spinning], 2) == []
+    assert warnings(narrow, 1) == [] and warnings([spinning], 2) == [] and warnings(narrow, 0) == []
+
+
+def _auto_detector(tmp_path, **overrides) -> tuple[LoopClosureDetector, list[str]]:
+    """The shipped FGF-Net at its default yaw_views (0: chosen by the field of view), what it logged at info."""
+    said: list[str] = []
+    settings = load_detector_config(None, "fgf_net", {"num_threads": 1, "database_path": str(tmp_path / "db"),
+                                                      **overrides})
+    detector, _ = LoopClosureDetector.open(settings, warn=lambda text: None, inform=said.append)
+    return detector, said
+
+
+@pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
+def test_yaw_views_0_chooses_by_the_field_of_view_at_the_first_keyframe_with_that_counts_threshold(real_data, tmp_path):
+    sidecar = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())
+    thresholds = {int(sidecar.get("yaw_views", 1)): sidecar["distance_threshold"],
+                  **{int(k): v for k, v in sidecar["distance_thresholds"].items()}}
+    livox = np.load(real_data / "sequences/hku_mb.npz")
+    narrow = [Scan(livox[f"xyz_{i:06d}"].astype(np.float32), stamp_ns=(i + 1) * SECOND) for i in range(3)]
+    spinning = kitti_frames(real_data)[:3]
+    for scans, views in ((narrow, 1), (spinning, 2)):
+        detector, said = _auto_detector(tmp_path / f"{views}")
+        assert load_detector_config(None, "fgf_net").yaw_views == 0 and detector.views_pending
+        for scan in scans:
+            assert detector.process(scan).keyframe_id is not None
+        assert detector.model.yaw_views == views and detector.threshold == pytest.approx(thresholds[views])
+        assert len(said) == 1 and f"yaw_views 0 (auto) chose {views}" in said[0], said  # once, not per scan
+        # the same descriptors and database as a node set to that count
+        fixed = LoopClosureDetector(load_detector_config(None, "fgf_net", {"num_threads": 1, "yaw_views": views}))
+        assert fixed.schema() == detector.schema() == detector.database.schema
+        prepared = fixed.model.prepare(scans[-1])
+        stored = detector.database.descriptor(len(detector.database) - 1)
+        assert np.allclose(fixed.model.describe([prepared])[0], stored, atol=1e-5)
+
+
+@pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
+def test_yaw_views_0_continues_a_saved_database_with_the_count_its_keyframes_were_described_with(real_data, tmp_path):
+    from lpr_core.database import SchemaMismatchError
+
+    first, _ = _auto_detector(tmp_path)
+    for scan in kitti_frames(real_data)[:2]:
+        first.process(scan)
+    first.save()
+    again, said = _auto_detector(tmp_path)  # before any scan: the saved keyframes say 2 views
+    assert not again.views_pending and again.model.yaw_views == 2 and len(again.database) == 2
+    assert len(said) == 1 and "chose 2: the keyframes in" in said[0]
+    livox = np.load(real_data / "sequences/hku_mb.npz")
+    again.process(Scan(livox["xyz_000000"].astype(np.float32), stamp_ns=first.database.keyframe(1).stamp_ns + 60 * SECOND))
+    assert again.model.yaw_views == 2 and len(said) == 1  # a narrow scan later does not change what the database holds
+    with pytest.raises(SchemaMismatchError):  # a node set to one view refuses two views' keyframes, as before
+        LoopClosureDetector.open(load_detector_config(None, "fgf_net", {"yaw_views": 1, "database_path": str(tmp_path / "db")}))
+    four, _ = LoopClosureDetector.open(load_detector_config(None, "fgf_net", {
+        "yaw_views": 4, "distance_threshold": 0.5, "database_path": str(tmp_path / "db4")}))
+    four.process(kitti_frames(real_data)[0])
+    four.save()
+    with pytest.raises(SchemaMismatchError, match="yaw_views 0: tried 1 and 2 views"):
+        _auto_detector(tmp_path, database_path=str(tmp_path / "db4"))
+    empty, said = _auto_detector(tmp_path, database_path=str(tmp_path / "none"))
+    assert empty.views_pending and said == []  # no keyframes: the first scan chooses
+
+
+def test_yaw_views_0_needs_a_threshold_for_each_count_it_may_choose(tmp_path):
+    sidecar = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())
+    for name in ("fgf_net.pt", "fgf_net.pt.json"):
+        shutil.copy(CHECKPOINTS / name, tmp_path / name)
+    one_view = {**sidecar, "distance_thresholds": {}}
+    (tmp_path / "fgf_net.pt.json").write_text(json.dumps({**one_view, "yaw_views": 1}))
+    with pytest.raises(ConfigError, match="yaw_views 0 may choose 2 views: `lpr calibrate --model fgf_net --yaw-views 2`"):
+        LoopClosureDetector(load_detector_config(None, "fgf_net", {"checkpoint": str(tmp_path / "fgf_net.pt")}))
+    fixed = LoopClosureDetector(load_detector_config(None, "fgf_net", {"checkpoint": str(tmp_path / "fgf_net.pt"),
+                                                                        "yaw_views": 1}))
+    assert fixed.threshold == pytest.approx(sidecar["distance_threshold"])  # the count it has still runs

@@ -135,16 +135,17 @@ def test_map_closures_scans_without_a_closure_are_never_reported() -> None:
     assert plain.recall_at_1 == 1.0  # what the placeholder would claim without `unreported`
 
 
-def _pointnetvlad_fixture(root: Path) -> None:
-    """Two runs past six places: each place a cloud of its own extent and height; run b sees it again with noise."""
+def _pointnetvlad_fixture(root: Path, unit: float = 1.0, azimuth_deg: float = 360.0) -> None:
+    """Two runs past six places: each place a cloud of its own extent and height; run b sees it again with noise.
+    unit: metres per fixture unit; azimuth_deg: how much of the horizon the clouds cover (about x)."""
     rng = np.random.default_rng(1)
     base = 1_400_000_000_000_000
     clouds = []
     for k in range(6):
         r = (0.15 + 0.12 * k) * np.sqrt(rng.uniform(0, 1, 4096))
-        a = rng.uniform(0, 2 * np.pi, 4096)
+        a = np.radians(rng.uniform(-azimuth_deg / 2, azimuth_deg / 2, 4096))
         z = rng.uniform(-0.1, 0.05 + 0.08 * (5 - k), 4096)
-        clouds.append(np.stack([r * np.cos(a), r * np.sin(a), z], axis=1))
+        clouds.append(np.stack([r * np.cos(a), r * np.sin(a), z], axis=1) * unit)
     for run, shift in (("run_a", 0.0), ("run_b", 2.0)):
         folder = root / run / "pointcloud_20m"
         folder.mkdir(parents=True)
@@ -188,6 +189,19 @@ def test_untrained_network_and_its_histogram_join_the_table(tmp_path: Path) -> N
     assert results.figure("histogram (fgf_net input)", "oxford").ar1 is not None
 
 
+def test_yaw_views_0_chooses_for_each_datasets_sensor(tmp_path: Path) -> None:
+    """The default yaw_views 0 chooses by each dataset's field of view: two views for whole sweeps, one for a sensor
+    that sees 70 degrees, in one run with one model."""
+    for name, azimuth in (("sweeps", 360.0), ("narrow", 70.0)):
+        _pointnetvlad_fixture(tmp_path / name, unit=40.0, azimuth_deg=azimuth)
+    config = EvalConfig(models=("fgf_net",), checkpoints={"fgf_net": "none"}, timing_scans=1, map_closures=False,
+                        data=(str(tmp_path / "sweeps"), str(tmp_path / "narrow")))
+    results = evaluate(config, progress=False, cache_root=tmp_path / "cache")
+    assert "yaw_views 0 chose 2" in results.figure("fgf_net (untrained)", "sweeps").note
+    assert "yaw_views 0 chose 1" in results.figure("fgf_net (untrained)", "narrow").note
+    assert results.figure("fgf_net (untrained)", "narrow").ar1 is not None
+
+
 def test_a_parameter_override_reaches_the_model_and_its_untrained_network(tmp_path: Path) -> None:
     root = tmp_path / "oxford"
     _pointnetvlad_fixture(root)
@@ -202,7 +216,7 @@ def test_a_parameter_override_reaches_the_model_and_its_untrained_network(tmp_pa
     shipped_views = build_methods(EvalConfig(models=("fgf_net",), checkpoints={"fgf_net": "none"}, data=(str(root),),
                                              map_closures=False))[1].model
     untrained = build_methods(config)[1]
-    assert untrained.model is not None and untrained.model.yaw_views == 1 != shipped_views.yaw_views  # config: 2
+    assert untrained.model is not None and untrained.model.yaw_views == 1 != shipped_views.yaw_views  # config: 0
     assert "yaw_views=1" in untrained.note
     with pytest.raises(ConfigError, match="mpoe_net"):  # a model --models does not name
         build_methods(EvalConfig(models=("fgf_net",), data=(str(root),), params={"mpoe_net": {"yaw_views": 1}}))

@@ -12,7 +12,7 @@ import torch
 
 from lpr_core.config import load_detector_config
 from lpr_core.models import REGISTRY, available, load_model, model_class
-from lpr_core.models.torch_model import TorchDescriptorModel
+from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel
 from lpr_core.scan import CameraFrame, Scan
 
 # descriptor size, and the parameter-count range (the paper's where published; else what a <= 10 MB checkpoint holds)
@@ -176,7 +176,11 @@ def test_lpr_models_json_lists_each_networks_shipped_checkpoint_and_the_node_loa
         assert all(spec.startswith("sim:") for spec in sidecar["training"]["data"])  # simulated data only (licences)
         assert sidecar["training"]["steps"] > 0 and np.isfinite(sidecar["metrics"]["val_recall_at_1"])
         shipped = load_model(load_detector_config(model=name), warn=lambda text: None)
-        calibrated = (sidecar.get("distance_thresholds") or {}).get(str(shipped.yaw_views), sidecar["distance_threshold"])
-        assert shipped.calibrated_threshold == pytest.approx(calibrated), f"{name} at yaw_views {shipped.yaw_views}"
+        setting = shipped.yaw_views_setting  # 0 (by the field of view) chooses 1 or 2: each needs its threshold
+        for views in AUTO_VIEW_CHOICES if setting == AUTO_VIEWS else (setting,):
+            shipped.set_yaw_views(views)
+            calibrated = (sidecar.get("distance_thresholds") or {}).get(str(views), sidecar["distance_threshold"])
+            assert shipped.calibrated_threshold == pytest.approx(calibrated), f"{name} at yaw_views {views}"
+        shipped.set_yaw_views(setting)
         scans = [shipped.prepare(s) for s in sim_scans[:1]]
         assert not np.allclose(shipped.describe(scans), model_of(name).describe(scans), atol=1e-4), f"{name}: untrained"

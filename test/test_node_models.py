@@ -31,11 +31,13 @@ def camera_drive(tmp_path_factory) -> Path:
 
 
 def untrained_checkpoint(model: str, folder: Path, extra: dict) -> Path:
-    """Untrained weights saved as a checkpoint file, as `lpr train` would save trained ones."""
-    config = load_detector_config(model=model, overrides={"checkpoint": "none", "distance_threshold": 1.0, **extra})
+    """Untrained weights saved as a checkpoint file, as `lpr train` would save trained ones: a threshold for one view
+    and for two (what yaw_views 0 may choose)."""
+    config = load_detector_config(model=model, overrides={"checkpoint": "none", "distance_threshold": 1.0,
+                                                          "yaw_views": 1, **extra})
     network = load_model(config, warn=lambda text: None)
     path = folder / f"{model}.pt"
-    network.save_checkpoint(path, {"distance_threshold": 0.5})
+    network.save_checkpoint(path, {"distance_threshold": 0.5, "distance_thresholds": {"2": 0.5}})
     return path
 
 

@@ -121,7 +121,7 @@ def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nod
         tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from lpr_core.detector import distance_threshold
 
-    tiny_config.write_text(yaml.safe_dump({**TINY, "validation_yaw_views": 1}))  # gcp_net's node runs at 2 views
+    tiny_config.write_text(yaml.safe_dump({**TINY, "validation_yaw_views": 1}))  # gcp_net's node may choose 2 views
     out = tmp_path / "run"
     assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
                  "--threads", "1"]) == 0
@@ -134,8 +134,10 @@ def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nod
     best = int(sidecar["training"]["epochs"])
     assert sidecar["metrics"]["val_f1_max"] == pytest.approx(float(rows[best]["val_f1_max"]))
     config = load_detector_config(None, "gcp_net", {"checkpoint": str(out / "gcp_net.pt")})
-    assert config.yaw_views == 2  # the node's default, which takes the threshold calibrated for it
-    assert distance_threshold(config, load_model(config, warn=lambda t: None)) == sidecar["distance_thresholds"]["2"]
+    assert config.yaw_views == 0  # the node's default: 1 or 2 by the field of view, each at its own threshold
+    for views, threshold in ((1, sidecar["distance_threshold"]), (2, sidecar["distance_thresholds"]["2"])):
+        fixed = load_detector_config(None, "gcp_net", {"checkpoint": str(out / "gcp_net.pt"), "yaw_views": views})
+        assert distance_threshold(fixed, load_model(fixed, warn=lambda t: None)) == threshold
 
     steps = list(csv.DictReader((out / "steps.csv").open()))
     assert [(int(r["epoch"]), int(r["step"])) for r in steps] == [(1, 1), (1, 2), (2, 3), (2, 4)]
@@ -166,6 +168,8 @@ def test_lpr_calibrate_records_a_threshold_per_yaw_views_that_the_node_takes(tin
                  "--threads", "1"]) == 0
     checkpoint = out / "gcp_net.pt"
     before = json.loads(Path(f"{checkpoint}.json").read_text())
+    # validated at the node's yaw_views 0, which chose 2 on the simulated sweeps: lpr train added the other count
+    assert before["yaw_views"] == 2 and set(before["distance_thresholds"]) == {"1"}
     weights = checkpoint.read_bytes()
     capsys.readouterr()
     assert main(["calibrate", "--model", "gcp_net", "--checkpoint", str(checkpoint), "--config", str(tiny_config),
@@ -173,7 +177,8 @@ def test_lpr_calibrate_records_a_threshold_per_yaw_views_that_the_node_takes(tin
     assert "gcp_net yaw_views 4: distance_threshold" in capsys.readouterr().out
     after = json.loads(Path(f"{checkpoint}.json").read_text())
     assert checkpoint.read_bytes() == weights  # the weights are not touched: databases built with them stay valid
-    assert {k: v for k, v in after.items() if k not in ("distance_thresholds", "calibration")} == before
+    calibrations = ("distance_thresholds", "calibration")
+    assert {k: v for k, v in after.items() if k not in calibrations} == {k: v for k, v in before.items() if k not in calibrations}
     assert set(after["distance_thresholds"]) == {"1", "4"} and all(t > 0 for t in after["distance_thresholds"].values())
     assert after["calibration"]["4"]["command"].startswith("lpr calibrate --model gcp_net ")
     assert after["calibration"]["4"]["metrics"]["val_threshold"] == after["distance_thresholds"]["4"]

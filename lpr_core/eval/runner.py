@@ -412,8 +412,15 @@ def _run_descriptor(fig: Figures, model: DescriptorModel, dataset: Dataset, conf
         fig.note = f"{len(dataset.sequences) - len(usable)} sequence(s) without camera images skipped (the model needs them)"
         if not usable:
             return
+    from lpr_core.models.torch_model import AUTO_VIEWS, TorchDescriptorModel
+
     sub = Dataset(dataset.label, dataset.specs, usable)
+    auto = isinstance(model, TorchDescriptorModel) and model.yaw_views_setting == AUTO_VIEWS
+    if auto:
+        model.set_yaw_views(AUTO_VIEWS)  # yaw_views 0 chooses again for each dataset's sensor (its first scan)
     descriptors = [describe(model, cache, s, progress) for s in usable]
+    if auto:
+        fig.note = "; ".join(filter(None, [fig.note, f"yaw_views 0 chose {model.yaw_views}"]))
     blocks: dict[tuple[int, int], np.ndarray] = {}
 
     def block(a: int, b: int) -> np.ndarray:

@@ -71,7 +71,7 @@ def load_model(config: DetectorConfig, warn: Callable[[str], None] = _warn) -> D
     import torch
 
     torch.set_num_threads(config.num_threads)
-    model.yaw_views = config.yaw_views  # type: ignore[attr-defined]
+    model.set_yaw_views(config.yaw_views)  # type: ignore[attr-defined]
     checkpoint = resolve_checkpoint(config.model, config.checkpoint)
     if checkpoint is None:
         warn(f"model {config.model} runs with untrained weights (checkpoint: {UNTRAINED}): descriptors are random "

@@ -27,11 +27,15 @@ import torch
 
 from lpr_core.errors import ConfigError
 from lpr_core.files import atomic_write, atomic_write_text
+from lpr_core.geometry import azimuth_coverage_deg
 from lpr_core.models.base import DescriptorModel, ModelParams, l2_distance
 from lpr_core.preprocess import PreparedScan, PreprocessConfig, turned_about_sensor
 
 UNTRAINED = "none"  # the checkpoint value that asks for untrained weights
 INIT_SEED = 0  # untrained weights are drawn from this seed: the same on every run
+AUTO_VIEWS = 0  # yaw_views 0: chosen by the sensor's field of view (views_for_field_of_view)
+NARROW_FOV_DEG = 180.0  # a sensor seeing less azimuth than this gains nothing from the scan turned 180 degrees
+AUTO_VIEW_CHOICES = (1, 2)  # what yaw_views 0 can become: a checkpoint needs a threshold for each
 
 
 def torch_device(name: str) -> torch.device:
@@ -43,6 +47,13 @@ def torch_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"device {name!r} asked for, but this machine has no CUDA device; use device:=cpu")
     return device
+
+
+def views_for_field_of_view(coverage_deg: float) -> int:
+    """yaw_views 0's choice for a sensor seeing `coverage_deg` of azimuth (lpr_core.geometry.azimuth_coverage_deg):
+    2 (reverse revisits describe alike) for a whole sweep, 1 below NARROW_FOV_DEG, where the scan turned 180 degrees
+    faces what the sensor never sees and only adds look-alike matches (README: the Livox Avia's hku_mb)."""
+    return 2 if coverage_deg >= NARROW_FOV_DEG else 1
 
 
 def file_digest(path: str | Path) -> str:
@@ -76,7 +87,8 @@ class TorchDescriptorModel(DescriptorModel):
     Their Params carry `input_points`, the point count the network was built for. With yaw_views V > 1 (set by
     load_model from the detector config), a descriptor is the sum of the network's descriptors of the scan turned
     about the sensor by k * 360 / V degrees, rescaled to their mean norm: V = 2 makes a street driven the other way
-    give the same descriptor, whatever the network learned."""
+    give the same descriptor, whatever the network learned. V = 0 (AUTO_VIEWS) is chosen by the sensor's field of
+    view from the first scan described (views_for_field_of_view), and then kept: set_yaw_views(0) starts over."""
 
     needs_checkpoint = True
     normalized_input: ClassVar[bool] = True  # the network expects points scaled into [-1, 1] (preprocessing.normalize)
@@ -92,6 +104,7 @@ class TorchDescriptorModel(DescriptorModel):
         self._weights_digest = ""
         self.sidecar_info: dict[str, Any] = {}
         self.yaw_views = 1
+        self.yaw_views_setting = 1  # what the config asked for (AUTO_VIEWS: yaw_views is chosen per sensor)
 
     @abstractmethod
     def build_network(self) -> torch.nn.Module:
@@ -117,9 +130,27 @@ class TorchDescriptorModel(DescriptorModel):
         """The network on to_tensors() output (moved to the model's device): B x descriptor_dim."""
         return self.network(**{k: v.to(self.torch_device) for k, v in inputs.items()})
 
+    def set_yaw_views(self, views: int) -> None:
+        """Describe with `views` turned copies of each scan from now on (0: chosen at the next scan described)."""
+        self.yaw_views = 1 if views == AUTO_VIEWS and self.needs_camera else views  # a camera model never turns
+        self.yaw_views_setting = self.yaw_views
+
+    def choose_yaw_views(self, views: int) -> None:
+        """yaw_views 0 (auto) chose `views`: describe with it until set_yaw_views (the setting stays 0)."""
+        self.yaw_views = views
+
+    def settle_yaw_views(self, sensor_points: np.ndarray) -> int:
+        """With yaw_views 0 (auto) still to choose, choose the count for the sensor that saw these points (sensor
+        frame, metres) and keep it; returns the count in use."""
+        if self.yaw_views == AUTO_VIEWS:
+            self.choose_yaw_views(views_for_field_of_view(azimuth_coverage_deg(sensor_points)))
+        return self.yaw_views
+
     def views_of(self, batch: Sequence[PreparedScan]) -> list[PreparedScan]:
         """What the network takes for the descriptors of `batch`: with yaw_views V, each scan turned by k * 360 / V
         degrees about the sensor, view by view (V x B scans); the batch itself when V is 1."""
+        if self.yaw_views == AUTO_VIEWS and batch:
+            self.settle_yaw_views(batch[0].sensor_points())
         views = self.yaw_views
         if views <= 1:
             return list(batch)
@@ -127,6 +158,8 @@ class TorchDescriptorModel(DescriptorModel):
 
     def embed_views(self, batch: Sequence[PreparedScan]) -> torch.Tensor:
         """B x descriptor_dim descriptors of prepared scans: the network's, or its yaw_views sum (class docstring)."""
+        if self.yaw_views == AUTO_VIEWS and batch:
+            self.settle_yaw_views(batch[0].sensor_points())
         if self.yaw_views <= 1:
             return self.embed(self.to_tensors(batch))
         out = self.embed(self.to_tensors(self.views_of(batch))).reshape(self.yaw_views, len(batch), -1)
@@ -180,6 +213,8 @@ class TorchDescriptorModel(DescriptorModel):
         """Write the state dict and its JSON sidecar, each atomically (temporary file, then rename). The sidecar
         records this model's yaw_views: a `distance_threshold` in `info` is one for descriptors of that many views."""
         path = Path(path)
+        if self.yaw_views == AUTO_VIEWS and "distance_threshold" in (info or {}):
+            raise ValueError("a distance_threshold is one for a yaw_views count: yaw_views 0 has not chosen one yet")
         info = {"yaw_views": self.yaw_views, **(info or {})}
         with atomic_write(path) as f:
             torch.save(self.network.state_dict(), f)

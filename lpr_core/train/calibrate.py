@@ -22,7 +22,7 @@ from lpr_core.datasets.cache import PreparedCache, default_cache_root
 from lpr_core.errors import ConfigError
 from lpr_core.files import atomic_write_text
 from lpr_core.models import load_model, resolve_checkpoint
-from lpr_core.models.torch_model import TorchDescriptorModel, read_sidecar
+from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel, read_sidecar
 from lpr_core.train.config import TrainConfig
 from lpr_core.train.trainer import commit, validate
 
@@ -30,7 +30,11 @@ from lpr_core.train.trainer import commit, validate
 def calibrate(config: TrainConfig, checkpoint: str, yaw_views: list[int], *, params_file: str | None = None,
               command: str = "", cache_root: Path | None = None) -> dict[int, dict[str, float]]:
     """Validate `checkpoint` ("" the shipped one) at each yaw_views on config.validation and record the
-    thresholds in its sidecar; returns the validation figures by yaw_views."""
+    thresholds in its sidecar; returns the validation figures by yaw_views. yaw_views 0 (chosen by the sensor's
+    field of view) stands for each count it can choose."""
+    yaw_views = sorted({v for asked in yaw_views for v in (AUTO_VIEW_CHOICES if asked == AUTO_VIEWS else (asked,))})
+    if any(v < 1 for v in yaw_views):
+        raise ConfigError(f"yaw_views to calibrate must be 1 to 8, or 0 for those the field of view may choose (got {yaw_views})")
     source = commit()  # the code that validates: later commits while it runs are not what it ran
     path = resolve_checkpoint(config.model, checkpoint)
     if path is None:

@@ -37,7 +37,7 @@ from lpr_core.datasets.mining import PlaceIndex
 from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import DescriptorModel, load_model
-from lpr_core.models.torch_model import TorchDescriptorModel
+from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel
 from lpr_core.train.augment import augment
 from lpr_core.train.config import TrainConfig
 from lpr_core.train.losses import compute_loss
@@ -213,22 +213,28 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
 
 def _calibrate_for_node(config: TrainConfig, out: Path, params_file: str | None, command: str,
                         cache_root: Path | None) -> dict[int, dict[str, float]]:
-    """Validated at other yaw_views than the node's: the kept checkpoint's threshold for the node's count (as
-    `lpr calibrate` records it), unless its sidecar has one. Not in the time budget: one validation a run."""
+    """The kept checkpoint's threshold for each yaw_views the node may run with (its count; 1 and 2 for yaw_views 0)
+    that its sidecar lacks (validated at another count), as `lpr calibrate` records it. Not in the time budget."""
     checkpoint = out / f"{config.model}.pt"
     if not checkpoint.is_file():
         return {}
     detector = load_detector_config(params_file, config.model, {"checkpoint": str(checkpoint), "distance_threshold": 1.0})
-    if config.validation_yaw_views in (0, detector.yaw_views):
-        return {}  # validated at the node's count: the training's threshold is the node's
     node_model = load_model(detector, warn=lambda text: None)  # refuses a missing or corrupt sidecar by name
-    if isinstance(node_model, TorchDescriptorModel) and node_model.calibrated_threshold is not None:
-        return {}  # a resumed run whose kept checkpoint was calibrated already
+    if not isinstance(node_model, TorchDescriptorModel):
+        return {}
+    counts = AUTO_VIEW_CHOICES if detector.yaw_views == AUTO_VIEWS else (detector.yaw_views,)
+    missing = []
+    for views in counts:  # the validated count has the training's threshold; a resumed run may have the others
+        node_model.set_yaw_views(views)
+        if node_model.calibrated_threshold is None:
+            missing.append(views)
+    if not missing:
+        return {}
     from lpr_core.train.calibrate import calibrate  # it validates with this module's validate()
 
-    print(f"calibrating {checkpoint} for the node's yaw_views {detector.yaw_views}", file=sys.stderr)
-    return calibrate(config, str(checkpoint), [detector.yaw_views], params_file=params_file,
-                     command=f"{command} (after training: validated at yaw_views {config.validation_yaw_views})",
+    print(f"calibrating {checkpoint} for the node's yaw_views {', '.join(map(str, missing))}", file=sys.stderr)
+    return calibrate(config, str(checkpoint), missing, params_file=params_file,
+                     command=f"{command} (after training: validated at yaw_views {config.validation_yaw_views or 'of the node'})",
                      cache_root=cache_root)
 
 

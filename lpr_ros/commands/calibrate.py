@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, help="fgf_net, mmdf, gcp_net, mpoe_net or ptnet_plt")
     parser.add_argument("--checkpoint", default="", help="the checkpoint (default: the shipped one)")
     parser.add_argument("--yaw-views", type=int, nargs="+", default=[2], metavar="N",
-                        help="yaw_views to calibrate for (default 2)")
+                        help="yaw_views to calibrate for (default 2; 0: 1 and 2, the counts yaw_views 0 may choose)")
     parser.add_argument("--validation", nargs="+", metavar="SPEC", help="held-out data (default: the training config's)")
     parser.add_argument("--config", help="training config (default: config/train/<model>.yaml)")
     parser.add_argument("--params", help="the node's params file for the model (default: config/<model>.yaml)")

@@ -62,6 +62,9 @@ def rebuild(args: argparse.Namespace, source: KeyframeDatabase) -> int:
     config = load_detector_config(args.params, args.model, overrides)
     detector = LoopClosureDetector(config)
     model = detector.model
+    first = next((cloud for cloud in map(source.cloud, range(len(source))) if cloud is not None), None)
+    if first is not None:
+        detector.settle_views(first)  # yaw_views 0: the count for the sensor of the stored clouds
     target = KeyframeDatabase(detector.schema(), index=config.database_index)
     missing = 0
     session = None
