@@ -117,6 +117,29 @@ def test_train_stops_when_validation_has_not_improved_for_patience_epochs(tiny_c
     assert json.loads((out / "gcp_net.pt.json").read_text())["training"]["epochs"] == 1
 
 
+def test_frozen_batchnorm_keeps_its_statistics_except_in_the_layers_named_to_train(
+        tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import torch
+
+    # lr 0: only the BatchNorm statistics can change, and only in the layer left to train on batch statistics
+    named = {**TINY, "lr": 0.0, "freeze_batchnorm": True, "training_batchnorm": ["vlad.bn2"], "epochs": 1}
+    tiny_config.write_text(yaml.safe_dump(named))
+    out = tmp_path / "run"
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
+                 "--threads", "1"]) == 0
+    state = torch.load(out / "gcp_net.pt")
+    initial = load_model(load_detector_config(None, "gcp_net", {"checkpoint": "none", "distance_threshold": 1.0}),
+                         warn=lambda t: None).network.state_dict()
+    moved = {key.rsplit(".", 1)[0] for key in state if key.endswith("running_mean")
+             and not torch.equal(state[key], initial[key])}
+    assert moved == {"vlad.bn2"}
+    tiny_config.write_text(yaml.safe_dump({**named, "training_batchnorm": ["vlad.nosuch"]}))
+    capsys.readouterr()
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(tmp_path / "bad"),
+                 "--no-progress", "--threads", "1"]) == 2
+    assert "training_batchnorm names vlad.nosuch, which are not BatchNorm layers of gcp_net" in capsys.readouterr().err
+
+
 def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nodes_views_and_logs_each_step(
         tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from lpr_core.detector import distance_threshold

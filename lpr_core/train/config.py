@@ -46,6 +46,8 @@ class TrainConfig:
     multistage_chunk: int = 0  # > 0: embed without grad, then backprop in chunks of this many clouds (MinkLoc3Dv2)
     freeze_batchnorm: bool = False  # train with every BatchNorm in eval mode (its initial statistics): for a network
     # whose batch statistics drown the place signal at batch 16 (MPOE-Net: positives as far apart as negatives)
+    training_batchnorm: tuple[str, ...] = ()  # with freeze_batchnorm: BatchNorm modules (network.named_modules()
+    # names) that still train on batch statistics (MPOE-Net: "bn", after the FC, centres its collapsed descriptors)
     loss: LossConfig = field(default_factory=LossConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     sim: dict[str, Any] = field(default_factory=dict)  # options of sim: specs (scans, camera, randomize, spacing)

@@ -34,6 +34,7 @@ from lpr_core.config import load_detector_config
 from lpr_core.datasets.base import PlaceSequence, open_datasets
 from lpr_core.datasets.cache import PreparedCache, default_cache_root
 from lpr_core.datasets.mining import PlaceIndex
+from lpr_core.errors import ConfigError
 from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import DescriptorModel, load_model
@@ -324,11 +325,17 @@ def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig
 
 
 def _train_mode(model: TorchDescriptorModel, config: TrainConfig) -> None:
-    """The network in training mode; with freeze_batchnorm, its BatchNorm layers stay in eval mode."""
+    """The network in training mode; with freeze_batchnorm, its BatchNorm layers stay in eval mode, except those
+    config.training_batchnorm names (a ConfigError naming the network's BatchNorm layers for a name that is not one)."""
     model.network.train()
     if config.freeze_batchnorm:
-        for module in model.network.modules():
-            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+        norms = {name: m for name, m in model.network.named_modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)}
+        unknown = [name for name in config.training_batchnorm if name not in norms]
+        if unknown:
+            raise ConfigError(f"training_batchnorm names {', '.join(unknown)}, which are not BatchNorm layers of "
+                              f"{config.model} (its last ones: {', '.join(list(norms)[-4:])})")
+        for name, module in norms.items():
+            if name not in config.training_batchnorm:
                 module.eval()
 
 
