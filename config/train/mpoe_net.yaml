@@ -35,8 +35,3 @@ freeze_batchnorm: true            # [C] untrained, in training mode, its batch s
                                   # apart as two places (1.40 vs 1.45; GCP-Net 0.88 vs 1.46); in eval mode 1e-4 vs 2e-4.
                                   # Frozen, training separates them (0.016 vs 0.098 after 120 steps), but validation
                                   # peaked in epoch 1 (recall@1 0.46, F1max 0.31; untrained 0.43, 0.36) and fell after
-training_batchnorm: [bn]          # [C] ... except the BatchNorm after the FC: batch statistics centre the nearly constant
-                                  # descriptors (distances ~1e-4 at the initial statistics), so the loss has distances to
-                                  # work on. World 901 at one view, 20-min probe: 0.460 / 0.308, 0.465 / 0.284, 0.525 /
-                                  # 0.372 in epochs 1-3, loss 0.79 -> 0.45 (every layer frozen: about 0.70 throughout)
-validation_yaw_views: 1           # the shipped run's protocol; lpr train then calibrates the node's other count (2)
