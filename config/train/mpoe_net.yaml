@@ -35,3 +35,7 @@ freeze_batchnorm: true            # [C] untrained, in training mode, its batch s
                                   # apart as two places (1.40 vs 1.45; GCP-Net 0.88 vs 1.46); in eval mode 1e-4 vs 2e-4.
                                   # Frozen, training separates them (0.016 vs 0.098 after 120 steps), but validation
                                   # peaked in epoch 1 (recall@1 0.46, F1max 0.31; untrained 0.43, 0.36) and fell after
+                                  # Tried: training_batchnorm: [bn] (the BatchNorm after the FC on batch statistics) with
+                                  # validation_yaw_views: 1: loss 0.79 -> 0.41-0.52, kept epoch 5 of 8 (30-min budget):
+                                  # 0.555 / 0.400 at one view, 0.580 / 0.430 at two (shipped: 0.565 / 0.349, 0.595 /
+                                  # 0.390); not shipped before a held-out evaluation (README, Training and evaluation)
