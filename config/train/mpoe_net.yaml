@@ -38,4 +38,4 @@ freeze_batchnorm: true            # [C] untrained, in training mode, its batch s
                                   # Tried: training_batchnorm: [bn] (the BatchNorm after the FC on batch statistics) with
                                   # validation_yaw_views: 1: loss 0.79 -> 0.41-0.52, kept epoch 5 of 8 (30-min budget):
                                   # 0.555 / 0.400 at one view, 0.580 / 0.430 at two (shipped: 0.565 / 0.349, 0.595 /
-                                  # 0.390); not shipped before a held-out evaluation (README, Training and evaluation)
+                                  # 0.390); held out no better (tour 0.545 / 0.580 vs 0.547 / 0.611; README). Not shipped
