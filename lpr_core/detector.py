@@ -146,14 +146,12 @@ class LoopClosureDetector:
         if not self.views_pending:
             return distance_threshold(config, self.model)
         for views in AUTO_VIEW_CHOICES:
-            self.model.set_yaw_views(views)  # type: ignore[attr-defined]
-            try:
-                distance_threshold(config, self.model)
-            except ConfigError as exc:
-                raise ConfigError(f"{exc} (yaw_views 0 may choose {views} views: `lpr calibrate --model "
-                                  f"{self.model.name} --yaw-views {views}` adds its threshold)") from None
-            finally:
-                self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
+            with self.model.trying_yaw_views(views):  # type: ignore[attr-defined]
+                try:
+                    distance_threshold(config, self.model)
+                except ConfigError as exc:
+                    raise ConfigError(f"{exc} (yaw_views 0 may choose {views} views: `lpr calibrate --model "
+                                      f"{self.model.name} --yaw-views {views}` adds its threshold)") from None
         return None
 
     def _settle_views(self, views: int, why: str) -> None:
@@ -167,12 +165,11 @@ class LoopClosureDetector:
     def _take_views_of(self, schema: DatabaseSchema) -> None:
         """yaw_views 0 and a database with keyframes: continue with the count they were described with."""
         for views in AUTO_VIEW_CHOICES:
-            self.model.set_yaw_views(views)  # type: ignore[attr-defined]
-            if self.schema() == schema:
-                self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
+            with self.model.trying_yaw_views(views):  # type: ignore[attr-defined]
+                described_so = self.schema() == schema
+            if described_so:
                 self._settle_views(views, "the database's keyframes were described with it")
                 return
-        self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
         raise SchemaMismatchError(f"the database was built by {schema.describe()}; this node runs {self.model.name} "
                                   f"with yaw_views 0, which describes with {' or '.join(map(str, AUTO_VIEW_CHOICES))} views")
 
@@ -180,14 +177,13 @@ class LoopClosureDetector:
         """open_database for yaw_views 0: the schema of whichever count the saved keyframes were described with."""
         mismatch: SchemaMismatchError | None = None
         for views in AUTO_VIEW_CHOICES:
-            self.model.set_yaw_views(views)  # type: ignore[attr-defined]
+            with self.model.trying_yaw_views(views):  # type: ignore[attr-defined]
+                schema = self.schema()
             try:
-                database, note = open_database(path, self.schema(), index=self.config.database_index)
+                database, note = open_database(path, schema, index=self.config.database_index)
             except SchemaMismatchError as exc:
                 mismatch = exc
                 continue
-            finally:
-                self.model.set_yaw_views(AUTO_VIEWS)  # type: ignore[attr-defined]
             if len(database):
                 self._settle_views(views, f"the keyframes in {path} were described with it")
             return database, note

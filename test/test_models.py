@@ -149,6 +149,26 @@ def test_yaw_views_2_gives_a_scan_turned_half_round_about_the_sensor_its_descrip
     assert gaps[1][2] != gaps[2][2]  # a database built with one yaw_views is refused under the other
 
 
+def test_trying_a_yaw_views_count_gives_its_schema_and_threshold_and_then_the_count_before():
+    """yaw_views 0 looks at what each count it may choose would be (the detector's start-up check, a saved database's
+    schema) without choosing: the model is as set to that count inside the block and back at 0 after, also when
+    the block raises."""
+    config = load_detector_config(model="fgf_net", overrides={"yaw_views": 0})
+    model = load_model(config, warn=lambda text: None)
+    digests = {}
+    for views in AUTO_VIEW_CHOICES:
+        fixed = load_model(load_detector_config(model="fgf_net", overrides={"yaw_views": views}), warn=lambda text: None)
+        with model.trying_yaw_views(views):
+            digests[views] = model.schema_digest()
+            assert model.calibrated_threshold == pytest.approx(fixed.calibrated_threshold)
+        assert digests[views] == fixed.schema_digest()
+        assert model.yaw_views == AUTO_VIEWS and model.yaw_views_setting == AUTO_VIEWS
+    assert digests[1] != digests[2]
+    with pytest.raises(RuntimeError, match="inside"), model.trying_yaw_views(2):
+        raise RuntimeError("inside")
+    assert model.yaw_views == AUTO_VIEWS
+
+
 @pytest.mark.parametrize("name", ["mmdf", "scan_context"])
 def test_yaw_views_is_refused_where_it_cannot_apply(name):
     from lpr_core.errors import ConfigError
@@ -178,9 +198,9 @@ def test_lpr_models_json_lists_each_networks_shipped_checkpoint_and_the_node_loa
         shipped = load_model(load_detector_config(model=name), warn=lambda text: None)
         setting = shipped.yaw_views_setting  # 0 (by the field of view) chooses 1 or 2: each needs its threshold
         for views in AUTO_VIEW_CHOICES if setting == AUTO_VIEWS else (setting,):
-            shipped.set_yaw_views(views)
             calibrated = (sidecar.get("distance_thresholds") or {}).get(str(views), sidecar["distance_threshold"])
-            assert shipped.calibrated_threshold == pytest.approx(calibrated), f"{name} at yaw_views {views}"
-        shipped.set_yaw_views(setting)
+            with shipped.trying_yaw_views(views):
+                assert shipped.calibrated_threshold == pytest.approx(calibrated), f"{name} at yaw_views {views}"
+        assert shipped.yaw_views == setting
         scans = [shipped.prepare(s) for s in sim_scans[:1]]
         assert not np.allclose(shipped.describe(scans), model_of(name).describe(scans), atol=1e-4), f"{name}: untrained"

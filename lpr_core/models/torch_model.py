@@ -17,7 +17,8 @@ import hashlib
 import json
 import pickle
 from abc import abstractmethod
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, ClassVar
@@ -138,6 +139,17 @@ class TorchDescriptorModel(DescriptorModel):
     def choose_yaw_views(self, views: int) -> None:
         """yaw_views 0 (auto) chose `views`: describe with it until set_yaw_views (the setting stays 0)."""
         self.yaw_views = views
+
+    @contextmanager
+    def trying_yaw_views(self, views: int) -> Iterator[None]:
+        """Inside the block the model is as with `views` (its schema, its calibrated threshold); the count in use
+        before it comes back after, whatever the block raised."""
+        before = self.yaw_views
+        self.yaw_views = views
+        try:
+            yield
+        finally:
+            self.yaw_views = before
 
     def settle_yaw_views(self, sensor_points: np.ndarray) -> int:
         """With yaw_views 0 (auto) still to choose, choose the count for the sensor that saw these points (sensor
