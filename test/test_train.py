@@ -138,6 +138,7 @@ def test_frozen_batchnorm_keeps_its_statistics_except_in_the_layers_named_to_tra
     assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(tmp_path / "bad"),
                  "--no-progress", "--threads", "1"]) == 2
     assert "training_batchnorm names vlad.nosuch, which are not BatchNorm layers of gcp_net" in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "log.csv").exists()  # refused before preparing data and validating anything
 
 
 def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nodes_views_and_logs_each_step(

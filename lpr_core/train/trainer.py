@@ -114,6 +114,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     started = time.monotonic()
     source = commit()  # the code this run started from: later commits while it trains are not what it ran
     model = build_model(config, params_file)
+    _batchnorm_layers(model, config)  # a misspelt training_batchnorm name fails now, not after preparing the data
     if device != "cpu":
         from lpr_core.models.torch_model import torch_device
 
@@ -324,17 +325,23 @@ def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig
     _train_mode(model, config)
 
 
+def _batchnorm_layers(model: TorchDescriptorModel, config: TrainConfig) -> dict[str, torch.nn.Module]:
+    """The network's BatchNorm layers by name; a ConfigError, naming them, for a config.training_batchnorm name
+    that is not one."""
+    norms = {name: m for name, m in model.network.named_modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)}
+    unknown = [name for name in config.training_batchnorm if name not in norms]
+    if unknown:
+        raise ConfigError(f"training_batchnorm names {', '.join(unknown)}, which are not BatchNorm layers of "
+                          f"{config.model} (its last ones: {', '.join(list(norms)[-4:])})")
+    return norms
+
+
 def _train_mode(model: TorchDescriptorModel, config: TrainConfig) -> None:
     """The network in training mode; with freeze_batchnorm, its BatchNorm layers stay in eval mode, except those
-    config.training_batchnorm names (a ConfigError naming the network's BatchNorm layers for a name that is not one)."""
+    config.training_batchnorm names."""
     model.network.train()
     if config.freeze_batchnorm:
-        norms = {name: m for name, m in model.network.named_modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)}
-        unknown = [name for name in config.training_batchnorm if name not in norms]
-        if unknown:
-            raise ConfigError(f"training_batchnorm names {', '.join(unknown)}, which are not BatchNorm layers of "
-                              f"{config.model} (its last ones: {', '.join(list(norms)[-4:])})")
-        for name, module in norms.items():
+        for name, module in _batchnorm_layers(model, config).items():
             if name not in config.training_batchnorm:
                 module.eval()
 
