@@ -57,7 +57,8 @@ class DetectorConfig:
     verification: Literal["icp", "none"] = "icp"  # geometric verification of candidates against stored keyframe clouds
     max_loop_rate_hz: float = 1.0  # at most this many accepted loops per second of message time (LIO-SAM takes 1/s; 0: no limit)
     yaw_views: int = 1  # learned models: descriptor summed over the scan turned by k*360/yaw_views deg (2: reverse revisits;
-    # 0: 2 for a sensor that sees >= 180 deg of azimuth, else 1, chosen at the first keyframe or by a saved database)
+    # 0: 2 for a sensor that sees >= 180 deg of azimuth, else 1, chosen at the first keyframe (1 may become 2 within
+    # AUTO_VIEWS_REVIEW_KEYFRAMES more, after a part sweep) or by a saved database)
     novelty_threshold: float = 0.0  # without odometry: a scan this close (descriptor distance) to the last keyframe is not one
     odometry_drift: float = 0.05  # with odometry: a loop may put two keyframes this fraction of the distance driven ...
     odometry_slack_m: float = 5.0  # ... plus this away from where odometry puts them (0 drift: no check)

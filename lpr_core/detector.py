@@ -29,6 +29,29 @@ from lpr_core.scan import Scan
 
 Warn = Callable[[str], None]
 HELD = "held:"  # how the reason of a verified loop that loop_consistency held back begins
+# yaw_views 0 chose fewer views than a whole sweep gets from the first keyframe's scan: so many keyframes more may
+# still show a whole sweep (a spinning sensor's driver can start with a part sweep) and choose again
+AUTO_VIEWS_REVIEW_KEYFRAMES = 10
+
+
+def redescribed(source: KeyframeDatabase, model: DescriptorModel, schema: DatabaseSchema,
+                index: str = "kdtree") -> tuple[KeyframeDatabase, int]:
+    """`source`'s keyframes described again by `model` from their stored clouds, with their ids, stamps, poses and
+    sessions, in a new database of `schema`; and how many were left out for want of a stored cloud."""
+    target = KeyframeDatabase(schema, index=index)
+    missing, session = 0, None
+    for i in range(len(source)):
+        keyframe, cloud = source.keyframe(i), source.cloud(i)
+        if cloud is None:
+            missing += 1
+            continue
+        if session is not None and keyframe.session != session:
+            target.start_new_session()
+        session = keyframe.session
+        descriptor = model.describe([model.prepare(Scan(cloud, stamp_ns=keyframe.stamp_ns))])[0]
+        target.add(descriptor, keyframe.stamp_ns, keyframe.keyframe_id, pose=keyframe.pose,
+                   key=model.key(descriptor[None])[0], cloud=cloud)
+    return target, missing
 
 
 @dataclass
@@ -105,6 +128,7 @@ class LoopClosureDetector:
         self.model: DescriptorModel = load_model(config, warn) if model is None else model
         self.warn, self.inform = warn, inform
         self._field_of_view_checked = False
+        self._views_review = 0  # keyframes left in which yaw_views 0 may still choose more views (_review_views)
         self.threshold = self._threshold(config)
         self.policy = KeyframePolicy(config)
         self.verification = config.verification_config() if config.verification == "icp" else None
@@ -258,6 +282,8 @@ class LoopClosureDetector:
         if not self._field_of_view_checked:
             self._field_of_view_checked = True
             self._check_field_of_view(scan)
+        elif self._views_review:
+            self._review_views(scan)
         descriptor = self.model.describe([prepared])[0]
         key = self.model.key(descriptor[None])[0]
         t2 = time.perf_counter()
@@ -300,6 +326,32 @@ class LoopClosureDetector:
             views = views_for_field_of_view(seen)
             self._settle_views(views, f"the sensor sees about {seen:.0f} degrees of azimuth "
                                       f"({'at least' if views > 1 else 'less than'} {NARROW_FOV_DEG:g})")
+            self._views_review = AUTO_VIEWS_REVIEW_KEYFRAMES if views < max(AUTO_VIEW_CHOICES) else 0
+
+    def _review_views(self, scan: Scan) -> None:
+        """yaw_views 0 chose fewer views from the first keyframe's scan than a whole sweep gets. A spinning sensor's
+        driver can start with a part sweep: if a keyframe among the next AUTO_VIEWS_REVIEW_KEYFRAMES sees a whole
+        sweep, choose again and describe the keyframes so far again from their stored clouds."""
+        self._views_review -= 1
+        seen = azimuth_coverage_deg(scan.points)
+        views = views_for_field_of_view(seen)
+        chosen = int(self.model.yaw_views)  # type: ignore[attr-defined]
+        if views <= chosen:
+            return
+        self._views_review = 0
+        why = (f"this keyframe's scan sees about {seen:.0f} degrees of azimuth, the first one's less than "
+               f"{NARROW_FOV_DEG:g} (a part sweep)")
+        if any(self.database.cloud(i) is None for i in range(len(self.database))):
+            self.warn(f"yaw_views 0 chose {chosen} at the first keyframe, but {why}; the keyframes so far have no stored "
+                      f"cloud to describe again (verification: none), so it stays {chosen}: set yaw_views: {views} "
+                      "for this sensor")
+            return
+        self.model.choose_yaw_views(views)  # type: ignore[attr-defined]
+        self.threshold = distance_threshold(self.config, self.model)
+        database, _ = redescribed(self.database, self.model, self.schema(), self.config.database_index)
+        self.use_database(database)
+        self.inform(f"yaw_views 0 (auto) chose {views} instead of {chosen}: {why}; the {len(database)} keyframes so far "
+                    "were described again")
 
     def _check_field_of_view(self, scan: Scan) -> None:
         """At the first keyframe: yaw_views 0 chooses the count by the sensor's field of view; a set count above 1

@@ -63,7 +63,8 @@ DESCRIPTIONS = {
     "device": "torch device of a learned model: cpu, cuda, cuda:0, ...",
     "yaw_views": "learned models: the descriptor is summed over the scan turned by k x 360 / yaw_views degrees (2: "
                  "reverse revisits describe alike); 0: chosen at the first keyframe, 2 for a sensor seeing at least 180 "
-                 "degrees of azimuth, else 1 (a saved database keeps the count its keyframes were described with)",
+                 "degrees of azimuth, else 1 (1 may still become 2 within 10 keyframes, after a part sweep; a saved "
+                 "database keeps the count its keyframes were described with)",
     "preprocessing.min_range_m": "drop points closer than this to the sensor",
     "preprocessing.max_range_m": "drop points farther than this (Scan Context: also its radius)",
     "preprocessing.ground_removal": "none, ransac (fit a plane) or band (drop points near the sensor's ground height)",

@@ -47,3 +47,29 @@ def test_rebuild_re_describes_a_saved_map_for_another_model_and_it_still_closes_
     loops = second.process(revisit).loops
     assert [loop.match_id for loop in loops] == [1]
     assert np.linalg.norm(loops[0].T_match_query[:3, 3]) < 0.5
+
+
+def test_rebuild_at_yaw_views_0_is_not_decided_by_a_part_sweep_at_the_start(tmp_path):
+    """A map whose first keyframe was a part sweep (a driver's first message) is rebuilt for the count of the whole
+    sweeps after it, as the node would choose: two views, which a node set to two opens."""
+    from lpr_core.geometry import azimuth_coverage_deg
+    from lpr_core.scan import Scan
+
+    scans = [simulate_drive(SimConfig(seed=2, scans=12, camera=False, trajectory="loop")).frame(i).scan for i in range(0, 12, 4)]
+    azimuth = np.degrees(np.arctan2(scans[0].points[:, 1], scans[0].points[:, 0]))
+    scans[0] = Scan(scans[0].points[np.abs(azimuth) < 55])
+    database = tmp_path / "map.lprdb"
+    first = LoopClosureDetector(load_detector_config(overrides={"database_path": str(database)}))
+    for k, scan in enumerate(scans):
+        scan.stamp_ns = k * SECOND
+        first.process(scan)
+    first.save()
+    assert azimuth_coverage_deg(first.database.cloud(0)) < 180 < azimuth_coverage_deg(first.database.cloud(1))
+    rebuilt = lpr("db", "rebuild", str(database), "--model", "fgf_net", "--checkpoint", "none",
+                  "-p", "distance_threshold=2.0")
+    assert rebuilt.returncode == 0 and "rebuilt 3 keyframes with fgf_net" in rebuilt.stdout, rebuilt.stderr
+    assert "yaw_views 0 (auto) chose 2" in rebuilt.stdout + rebuilt.stderr
+    two_views = load_detector_config(model="fgf_net", overrides={"checkpoint": "none", "distance_threshold": 2.0,
+                                                                  "yaw_views": 2, "database_path": str(database)})
+    opened, note = LoopClosureDetector.open(two_views)
+    assert note is None and len(opened.database) == 3

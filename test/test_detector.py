@@ -298,6 +298,55 @@ def test_yaw_views_0_continues_a_saved_database_with_the_count_its_keyframes_wer
     assert empty.views_pending and said == []  # no keyframes: the first scan chooses
 
 
+def _part_sweep_then_whole(real_data) -> list[Scan]:
+    """A spinning sensor's driver starting with a part sweep: KITTI 00's frame 0 cut to 110 degrees ahead, then
+    frames 1 and 2 whole."""
+    frames = kitti_frames(real_data)[:3]
+    azimuth = np.degrees(np.arctan2(frames[0].points[:, 1], frames[0].points[:, 0]))
+    ahead = np.abs(azimuth) < 55
+    part = Scan(frames[0].points[ahead], stamp_ns=SECOND, intensity=frames[0].intensity[ahead])
+    return [part] + [Scan(f.points, stamp_ns=(i + 2) * SECOND, intensity=f.intensity) for i, f in enumerate(frames[1:])]
+
+
+@pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
+def test_yaw_views_0_chooses_again_when_the_first_keyframe_was_a_part_sweep(real_data, tmp_path):
+    """The first keyframe's 110 degrees choose one view; the next keyframe's whole sweep chooses two, and the first
+    keyframe is described again from its stored cloud: the database is what a node set to two views would hold
+    for those clouds, and a restart continues with two."""
+    scans = _part_sweep_then_whole(real_data)
+    assert azimuth_coverage_deg(scans[0].points) < 180 < azimuth_coverage_deg(scans[1].points)
+    detector, said = _auto_detector(tmp_path)
+    assert detector.process(scans[0]).keyframe_id is not None
+    assert detector.model.yaw_views == 1 and len(said) == 1 and "chose 1" in said[0]
+    for scan in scans[1:]:
+        assert detector.process(scan).keyframe_id is not None
+    assert detector.model.yaw_views == 2 and len(said) == 2, said
+    assert "chose 2 instead of 1" in said[1] and "a part sweep" in said[1] and "the 1 keyframes so far" in said[1]
+    fixed = LoopClosureDetector(load_detector_config(None, "fgf_net", {"num_threads": 1, "yaw_views": 2}))
+    assert detector.database.schema == fixed.schema() and detector.threshold == pytest.approx(fixed.threshold)
+    assert [detector.database.keyframe(i).keyframe_id for i in range(3)] == [0, 1, 2]
+    first = detector.database.cloud(0)
+    expected = [fixed.model.describe([fixed.model.prepare(Scan(first, stamp_ns=SECOND))])[0],
+                *(fixed.model.describe([fixed.model.prepare(scan)])[0] for scan in scans[1:])]
+    assert np.allclose(detector.database.descriptors(range(3)), np.stack(expected), atol=1e-5)
+    detector.save()
+    again, said_again = _auto_detector(tmp_path)
+    assert again.model.yaw_views == 2 and len(again.database) == 3 and "chose 2" in said_again[0]
+    # without stored clouds (no verification) nothing can be described again: it stays at one view and says why
+    warned: list[str] = []
+    bare = LoopClosureDetector(load_detector_config(None, "fgf_net", {"num_threads": 1, "verification": "none"}),
+                               warn=warned.append, inform=lambda text: None)
+    for scan in scans:
+        bare.process(scan)
+    assert bare.model.yaw_views == 1 and len(warned) == 1 and "set yaw_views: 2 for this sensor" in warned[0], warned
+    # a narrow sensor stays at one view through the keyframes that may still choose again
+    livox = np.load(real_data / "sequences/hku_mb.npz")
+    narrow, said = _auto_detector(tmp_path / "narrow")
+    for i in range(4):
+        narrow.process(Scan(livox[f"xyz_{i:06d}"].astype(np.float32), stamp_ns=(i + 1) * SECOND))
+    assert narrow.model.yaw_views == 1 and len(said) == 1
+
+
 def test_yaw_views_0_needs_a_threshold_for_each_count_it_may_choose(tmp_path):
     sidecar = json.loads((CHECKPOINTS / "fgf_net.pt.json").read_text())
     for name in ("fgf_net.pt", "fgf_net.pt.json"):

@@ -138,7 +138,7 @@ def detect_sequences(config: DetectorConfig, sequences: Sequence[PlaceSequence],
         revisit = revisit_mask(np.array(keyframe_positions), np.array(keyframe_stamps),
                                LoopProtocol(config.exclusion_window_s, tp_m, fp_m))
         scores.revisits, scores.found_revisits = int(revisit.sum()), int((revisit & np.array(keyframe_found)).sum())
-    # what it ran with (with yaw_views 0: the threshold of the count the first keyframe chose; none without keyframes)
+    # what it ran with (with yaw_views 0: the threshold of the count the keyframes chose; none without keyframes)
     scores.threshold = detector.threshold if detector.threshold is not None else float("nan")
     scores.candidate_threshold = detector.candidate_threshold if detector.candidate_threshold is not None else float("nan")
     return scores, judged

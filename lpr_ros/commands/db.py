@@ -53,32 +53,20 @@ def rebuild(args: argparse.Namespace, source: KeyframeDatabase) -> int:
     import numpy as np
 
     from lpr_core.config import load_detector_config
-    from lpr_core.database import KeyframeDatabase
-    from lpr_core.detector import LoopClosureDetector
+    from lpr_core.detector import AUTO_VIEWS_REVIEW_KEYFRAMES, LoopClosureDetector, redescribed
     from lpr_core.errors import DatabaseError
-    from lpr_core.scan import Scan
+    from lpr_core.geometry import azimuth_coverage_deg
 
     overrides = [*args.param, *([f"checkpoint={args.checkpoint}"] if args.checkpoint else [])]
     config = load_detector_config(args.params, args.model, overrides)
     detector = LoopClosureDetector(config)
     model = detector.model
-    first = next((cloud for cloud in map(source.cloud, range(len(source))) if cloud is not None), None)
-    if first is not None:
-        detector.settle_views(first)  # yaw_views 0: the count for the sensor of the stored clouds
-    target = KeyframeDatabase(detector.schema(), index=config.database_index)
-    missing = 0
-    session = None
-    for i in range(len(source)):
-        keyframe, cloud = source.keyframe(i), source.cloud(i)
-        if cloud is None:
-            missing += 1
-            continue
-        if session is not None and keyframe.session != session:
-            target.start_new_session()
-        session = keyframe.session
-        descriptor = model.describe([model.prepare(Scan(cloud, stamp_ns=keyframe.stamp_ns))])[0]
-        target.add(descriptor, keyframe.stamp_ns, keyframe.keyframe_id, pose=keyframe.pose,
-                   key=model.key(descriptor[None])[0], cloud=cloud)
+    # yaw_views 0: the count for the sensor of the stored clouds, judged as the node does, by the widest of the first
+    # keyframes (a part sweep at the start does not decide)
+    clouds = [c for c in map(source.cloud, range(min(len(source), AUTO_VIEWS_REVIEW_KEYFRAMES + 1))) if c is not None]
+    if clouds:
+        detector.settle_views(max(clouds, key=azimuth_coverage_deg))
+    target, missing = redescribed(source, model, detector.schema(), config.database_index)
     if missing:
         print(f"warning: {missing} keyframe(s) had no stored cloud and were left out", file=sys.stderr)
     if not len(target):
