@@ -318,6 +318,7 @@ def test_yaw_views_0_chooses_again_when_the_first_keyframe_was_a_part_sweep(real
     detector, said = _auto_detector(tmp_path)
     assert detector.process(scans[0]).keyframe_id is not None
     assert detector.model.yaw_views == 1 and len(said) == 1 and "chose 1" in said[0]
+    detector.save()  # an autosave of the one-view keyframe: the save after the new choice replaces it whole
     for scan in scans[1:]:
         assert detector.process(scan).keyframe_id is not None
     assert detector.model.yaw_views == 2 and len(said) == 2, said
