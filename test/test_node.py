@@ -474,11 +474,14 @@ def test_a_clock_jumping_back_starts_a_new_session_with_a_warning(node_factory, 
 
 def test_a_second_sigint_during_the_final_save_lets_it_finish(node_factory, client, tmp_path):
     database = tmp_path / "map.lprdb"
-    node = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", "-p", "novelty_threshold:=0.0",
-                        "-p", "queue_size:=100")  # a burst at 20 Hz: no scan may be dropped
+    # a burst at 20 Hz: no scan may be dropped, neither by the node's queue nor by the reader's history (the sensor
+    # QoS keeps the last 5, which a loaded CI machine's executor can fall behind)
+    node = node_factory("-p", RELIABLE, "-p", "qos_overrides./points.subscription.depth:=100", "-p",
+                        f"database_path:={database}", "-p", "novelty_threshold:=0.0", "-p", "queue_size:=100")
     assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
     sent = publish_laps(client, sim_scans(), laps=1, start_ns=0, period_s=0.05)
-    client.wait_until(lambda d: d["database_size"] == str(sent), timeout=60)
+    diag = client.wait_until(lambda d: d["database_size"] == str(sent), timeout=60)
+    assert diag["database_size"] == str(sent), diag  # every scan a keyframe before the Ctrl-C
     node.proc.send_signal(signal.SIGINT)
     assert node.wait_for_output(f"saving {sent} keyframes", timeout=30), node.output()
     if node.proc.poll() is None:
