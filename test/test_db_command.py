@@ -20,14 +20,20 @@ def lpr(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([LPR, *args], capture_output=True, text=True, timeout=900)
 
 
+def saved_map(scans: list, database: Path) -> LoopClosureDetector:
+    """A Scan Context map of `scans` (stamps 1 s apart, from 0), saved at `database`; the detector that made it."""
+    detector = LoopClosureDetector(load_detector_config(overrides={"database_path": str(database)}))
+    for k, scan in enumerate(scans):
+        scan.stamp_ns = k * SECOND
+        detector.process(scan)
+    detector.save()
+    return detector
+
+
 def test_rebuild_re_describes_a_saved_map_for_another_model_and_it_still_closes_loops(tmp_path):
     scans = [simulate_drive(SimConfig(seed=2, scans=12, camera=False, trajectory="loop")).frame(i).scan for i in range(0, 12, 3)]
     database = tmp_path / "map.lprdb"
-    first = LoopClosureDetector(load_detector_config(overrides={"database_path": str(database)}))
-    for k, scan in enumerate(scans):
-        scan.stamp_ns = k * SECOND
-        first.process(scan)
-    first.save()
+    saved_map(scans, database)
     info = lpr("db", "info", str(database))
     assert info.returncode == 0 and "4 keyframes in 1 session(s), 4 with a stored cloud" in info.stdout, info.stdout
     same = lpr("db", "rebuild", str(database), "--model", "scan_context", "--out", str(tmp_path / "sc.lprdb"))
@@ -59,11 +65,7 @@ def test_rebuild_at_yaw_views_0_is_not_decided_by_a_part_sweep_at_the_start(tmp_
     azimuth = np.degrees(np.arctan2(scans[0].points[:, 1], scans[0].points[:, 0]))
     scans[0] = Scan(scans[0].points[np.abs(azimuth) < 55])
     database = tmp_path / "map.lprdb"
-    first = LoopClosureDetector(load_detector_config(overrides={"database_path": str(database)}))
-    for k, scan in enumerate(scans):
-        scan.stamp_ns = k * SECOND
-        first.process(scan)
-    first.save()
+    first = saved_map(scans, database)
     assert azimuth_coverage_deg(first.database.cloud(0)) < 180 < azimuth_coverage_deg(first.database.cloud(1))
     rebuilt = lpr("db", "rebuild", str(database), "--model", "fgf_net", "--checkpoint", "none",
                   "-p", "distance_threshold=2.0")
