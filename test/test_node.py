@@ -81,6 +81,7 @@ def publish_laps(client: RosClient, scans: list[Scan], laps: int, start_ns: int,
 
 ALL_LOOPS = "max_loop_rate_hz:=0.0"  # these tests publish 10 scans a second and want every loop
 NO_DROP = "queue_size:=100"  # ... and every scan processed: the default queue of 5 drops the oldest under CI load
+DEEP = "qos_overrides./points.subscription.depth:=100"  # nor may the reader's history (sensor-data QoS: keep last 5)
 
 
 def lio_sam_subscription(client: RosClient) -> list:
@@ -98,7 +99,8 @@ def lio_sam_subscription(client: RosClient) -> list:
 
 def test_node_reports_revisits_that_lio_sam_accepts(node_factory, client, kitti_scans):
     lio_sam = lio_sam_subscription(client)
-    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", NO_DROP, "-r", "loop_closures:=/lio_loop/loop_closure_detection")
+    node = node_factory("-p", RELIABLE, "-p", DEEP, "-p", ALL_LOOPS, "-p", NO_DROP,
+                        "-r", "loop_closures:=/lio_loop/loop_closure_detection")
     assert client.wait_for_subscriber(), node.output()
     start = 1_700_000_000 * SECOND
     sent = publish_laps(client, kitti_scans, laps=2, start_ns=start)
@@ -255,7 +257,7 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
                                                                                     tmp_path, stop_signal):
     database = tmp_path / "keyframes.lprdb"
     n = len(kitti_scans)
-    first = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", log="first.log")
+    first = node_factory("-p", RELIABLE, "-p", DEEP, "-p", f"database_path:={database}", log="first.log")
     c = RosClient()
     try:
         assert c.wait_for_subscriber()
@@ -269,7 +271,7 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
     assert database.exists(), first.output()
     assert f"saved {n} keyframes" in first.output()
 
-    second = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", f"database_path:={database}", log="second.log")
+    second = node_factory("-p", RELIABLE, "-p", DEEP, "-p", ALL_LOOPS, "-p", f"database_path:={database}", log="second.log")
     c = RosClient()
     try:
         assert c.wait_for_subscriber() and second.wait_for_output("listening on")
@@ -290,7 +292,8 @@ def test_database_saved_on_shutdown_makes_earlier_keyframes_matchable_after_rest
 def test_a_failing_save_is_reported_and_detection_goes_on(node_factory, client, kitti_scans, tmp_path):
     folder = tmp_path / "maps"
     folder.mkdir()
-    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", NO_DROP, "-p", f"database_path:={folder / 'keyframes.lprdb'}",
+    node = node_factory("-p", RELIABLE, "-p", DEEP, "-p", ALL_LOOPS, "-p", NO_DROP,
+                        "-p", f"database_path:={folder / 'keyframes.lprdb'}",
                         "-p", "autosave_period_s:=0.3")
     assert client.wait_for_subscriber(), node.output()
     shutil.rmtree(folder)
@@ -388,7 +391,7 @@ def test_services_save_clear_and_pause(node_factory, client, tmp_path):
 
     database = tmp_path / "map.lprdb"
     scans = sim_scans()[:3]
-    node = node_factory("-p", RELIABLE, "-p", f"database_path:={database}", "-p", "autosave_period_s:=0.0",
+    node = node_factory("-p", RELIABLE, "-p", DEEP, "-p", f"database_path:={database}", "-p", "autosave_period_s:=0.0",
                         "-p", "novelty_threshold:=0.0")
     assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
     publish_laps(client, scans, laps=1, start_ns=0)
@@ -459,7 +462,7 @@ def test_diagnostics_count_over_a_window_check_the_rate_and_go_stale(node_factor
 
 def test_a_clock_jumping_back_starts_a_new_session_with_a_warning(node_factory, client):
     scans = sim_scans()[:3]
-    node = node_factory("-p", RELIABLE, "-p", ALL_LOOPS, "-p", "novelty_threshold:=0.0")
+    node = node_factory("-p", RELIABLE, "-p", DEEP, "-p", ALL_LOOPS, "-p", "novelty_threshold:=0.0")
     assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
     publish_laps(client, scans, laps=1, start_ns=100 * SECOND)
     publish_laps(client, scans, laps=1, start_ns=10 * SECOND)  # a bag looped: the stamps start over
@@ -476,7 +479,7 @@ def test_a_second_sigint_during_the_final_save_lets_it_finish(node_factory, clie
     database = tmp_path / "map.lprdb"
     # a burst at 20 Hz: no scan may be dropped, neither by the node's queue nor by the reader's history (the sensor
     # QoS keeps the last 5, which a loaded CI machine's executor can fall behind)
-    node = node_factory("-p", RELIABLE, "-p", "qos_overrides./points.subscription.depth:=100", "-p",
+    node = node_factory("-p", RELIABLE, "-p", DEEP, "-p",
                         f"database_path:={database}", "-p", "novelty_threshold:=0.0", "-p", "queue_size:=100")
     assert client.wait_for_subscriber() and node.wait_for_output("listening on"), node.output()
     sent = publish_laps(client, sim_scans(), laps=1, start_ns=0, period_s=0.05)
