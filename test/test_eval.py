@@ -270,3 +270,28 @@ def test_separation_says_whether_a_distance_threshold_can_tell_true_from_false_m
     fooled = loop_closure_pr(confused, positions, stamps_ns, exclusion_window_s=5.0)
     assert knows.recall_at_1 == fooled.recall_at_1 == 1.0
     assert knows.separation == 1.0 and fooled.separation == 0.0
+
+
+def test_several_retrieval_radii_in_one_run_give_each_radius_its_own_figures(tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LPR_CACHE_DIR", str(tmp_path / "cache"))
+    _pointnetvlad_fixture(tmp_path / "oxford")  # run_b's submaps lie 2 m from run_a's, 100 m apart along the run
+
+    def lpr_eval(out: str, *radii: str) -> dict:
+        parser = argparse.ArgumentParser()
+        eval_command.add_arguments(parser)
+        args = parser.parse_args(["--data", str(tmp_path / "oxford"), "--out", str(tmp_path / out), "--timing-scans", "1",
+                                  "--data-option", "pointnetvlad.scale_m=25", "--no-progress", "--no-map-closures",
+                                  "--retrieval-m", *radii])
+        assert eval_command.run(args) == 0
+        return {f["method"]: f for f in json.loads((tmp_path / out / "results.json").read_text())["figures"]}
+
+    several = lpr_eval("several", "25", "3", "1.5")
+    alone = lpr_eval("alone", "3")
+    for method in (REFERENCE, HISTOGRAM):
+        assert several[method]["ar1_at_m"]["3"] == [alone[method]["ar1"], alone[method]["ar1_percent"]]
+        assert len(several[method]["recall_at_n"]) == 25 and several[method]["ar1"] == 1.0  # the first radius's
+        assert "1.5" not in several[method]["ar1_at_m"]  # no submap of the other run lies within 1.5 m
+    table = (tmp_path / "several" / "results.md").read_text()
+    assert "| AR@1 / AR@1% (3 m) | AR@1 / AR@1% (1.5 m) | ms/scan |" in table
+    assert f"| {several[REFERENCE]['ar1']:.3f} | 1.000 | 1.000 / 1.000 | — / — |" in table

@@ -20,6 +20,8 @@ def _cell(value: float | None, digits: int = 3) -> str:
 def markdown(results: EvalResults) -> str:
     """The comparison table with the protocol it was measured by."""
     c = results.config
+    radii = [f"{m:g}" for m in c.retrieval_radii[1:]]
+    columns = (*COLUMNS[:8], *(f"AR@1 / AR@1% ({m} m)" for m in radii), *COLUMNS[8:])
     lines = [
         "# lpr eval",
         "",
@@ -31,19 +33,22 @@ def markdown(results: EvalResults) -> str:
         "the nearest earlier visit); separation: the probability that a true top-1 match lies nearer than a false one "
         "(1: a distance threshold separates them, 0.5: chance, below: the false ones are nearer). Retrieval (PointNetVLAD "
         "protocol): true within "
-        f"{c.retrieval_m:g} m; AR@1 and AR@1% over the queries with a true match. ms/scan: preprocessing + descriptor "
+        f"{c.retrieval_m:g} m; AR@1 and AR@1% over the queries with a true match"
+        + "".join(f"; AR@1 / AR@1% ({m:g} m): the same within {m:g} m" for m in c.retrieval_radii[1:])
+        + ". ms/scan: preprocessing + descriptor "
         "at batch 1 (median); MapClosures: KISS-ICP odometry, local maps and matching, per scan.",
         "",
         "| dataset | sequences | retrieval |",
         "|---|---|---|",
         *(f"| {d.label} | {'; '.join(describe_short(s) for s in d.sequences)} | {d.retrieval_mode} |" for d in results.datasets),
         "",
-        "| " + " | ".join(COLUMNS) + " |",
-        "|" + "---|" * len(COLUMNS),
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
     ]
     for f in results.figures:
+        within = tuple(" / ".join(_cell(v) for v in f.ar1_at_m.get(m, (None, None))) for m in radii)
         row = (f.method, f.dataset, _cell(f.f1_max), _cell(f.recall_at_1), _cell(f.reverse_recall_at_1), _cell(f.separation),
-               _cell(f.ar1), _cell(f.ar1_percent),
+               _cell(f.ar1), _cell(f.ar1_percent), *within,
                _cell(f.ms_per_scan, 1), f.note.replace("|", "/"))
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", f"Wall time: {results.wall_s:.0f} s."]

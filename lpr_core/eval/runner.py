@@ -18,7 +18,8 @@ sessions of one place). Per dataset:
 - retrieval (PointNetVLAD protocol, retrieval_recall): where a group holds several runs, every run's scans query
   every other run of the group (AR@N averaged over the run pairs); otherwise, with several sequences (or a
   retrieval_exclude_s), every scan queries all the others ("leave-one-out"; other groups are distractors, and
-  scans of its own sequence within retrieval_exclude_s are left out of its database). True within retrieval_m.
+  scans of its own sequence within retrieval_exclude_s are left out of its database). True within retrieval_m;
+  also within each of more_retrieval_m, from the same distances (AR@1 and AR@1% per radius: Figures.ar1_at_m);
 - ms/scan: preprocessing + descriptor of one scan at batch 1, the median over the first timing_scans scans
   (file reading excluded); MapClosures: its whole pipeline over the sequence divided by its scans.
 """
@@ -60,6 +61,7 @@ class EvalConfig:
     tp_m: float = 3.0
     fp_m: float = 20.0
     retrieval_m: float = 25.0
+    more_retrieval_m: tuple[float, ...] = ()  # further radii scored from the same distances (AR@1, AR@1% each)
     retrieval_exclude_s: float = 0.0
     max_n: int = 25
     timing_scans: int = 20
@@ -72,8 +74,13 @@ class EvalConfig:
             raise ConfigError("lpr eval needs at least one --data SPEC")
         if not 0 < self.tp_m < self.fp_m:
             raise ConfigError(f"need 0 < tp_m < fp_m, got {self.tp_m}, {self.fp_m}")
-        if self.exclusion_window_s < 0 or self.retrieval_m <= 0 or self.max_n < 1 or self.timing_scans < 1:
-            raise ConfigError("exclusion window >= 0, retrieval_m > 0, max_n >= 1 and timing_scans >= 1 are required")
+        if self.exclusion_window_s < 0 or min(self.retrieval_radii) <= 0 or self.max_n < 1 or self.timing_scans < 1:
+            raise ConfigError("exclusion window >= 0, retrieval radii > 0, max_n >= 1 and timing_scans >= 1 are required")
+
+    @property
+    def retrieval_radii(self) -> tuple[float, ...]:
+        """retrieval_m first (the AR@N curve's), then the further radii, each once."""
+        return tuple(dict.fromkeys((self.retrieval_m, *self.more_retrieval_m)))
 
 
 @dataclass
@@ -111,6 +118,7 @@ class Figures:
     ar1: float | None = None
     ar1_percent: float | None = None
     recall_at_n: list[float] = field(default_factory=list)
+    ar1_at_m: dict[str, list[float]] = field(default_factory=dict)  # each further radius ("3") -> [AR@1, AR@1%]
     ms_per_scan: float | None = None
     pr_curves: dict[str, dict[str, list[float]]] = field(default_factory=dict)  # sequence -> precision, recall
     per_sequence: dict[str, dict[str, float]] = field(default_factory=dict)
@@ -307,7 +315,23 @@ def loop_closure(figures: Figures, sequences: list[PlaceSequence], distances: li
 
 
 def retrieval(figures: Figures, dataset: Dataset, block: Any, config: EvalConfig) -> None:
-    """Fill AR@1, AR@1% and the AR@N curve; block(a, b) gives the distances between sequences a and b."""
+    """Fill AR@1, AR@1% and the AR@N curve within retrieval_m, and AR@1 / AR@1% within each further radius;
+    block(a, b) gives the distances between sequences a and b."""
+    for k, radius in enumerate(config.retrieval_radii):
+        scored = _retrieval_within(dataset, block, config, radius)
+        if scored is None:  # no query has a true match this close (or retrieval does not apply)
+            continue
+        curve, at_1_percent = scored
+        if k == 0:
+            figures.recall_at_n = [float(v) for v in curve]
+            figures.ar1 = float(curve[0])
+            figures.ar1_percent = float(at_1_percent)
+        else:
+            figures.ar1_at_m[f"{radius:g}"] = [float(curve[0]), float(at_1_percent)]
+
+
+def _retrieval_within(dataset: Dataset, block: Any, config: EvalConfig, radius: float) -> tuple[np.ndarray, float] | None:
+    """The AR@1..max_n curve and AR@1% with a true match within `radius`; None where retrieval does not apply."""
     seqs = dataset.sequences
     if dataset.retrieval_mode == "runs":
         results = []
@@ -315,15 +339,15 @@ def retrieval(figures: Figures, dataset: Dataset, block: Any, config: EvalConfig
             for b, db in enumerate(seqs):
                 if a != b and qa.group == db.group:
                     r = retrieval_recall(np.zeros((len(qa), 1)), qa.positions, np.zeros((len(db), 1)), db.positions,
-                                         config.retrieval_m, config.max_n, distance=block(a, b))
+                                         radius, config.max_n, distance=block(a, b))
                     if r.queries:
                         results.append(r)
-        if results:
-            curve = np.mean([_padded(r.recall_at, config.max_n) for r in results], axis=0)
-            _set_retrieval(figures, curve, float(np.mean([r.recall_at_1_percent for r in results])))
-        return
+        if not results:
+            return None
+        curve = np.mean([_padded(r.recall_at, config.max_n) for r in results], axis=0)
+        return curve, float(np.mean([r.recall_at_1_percent for r in results]))
     if len(seqs) < 2 and config.retrieval_exclude_s <= 0:
-        return
+        return None
     groups = {g: k for k, g in enumerate(dict.fromkeys(s.group for s in seqs))}
     offsets = [np.array([GROUP_OFFSET_M * groups[s.group], 0.0, 0.0]) for s in seqs]
     positions = np.concatenate([s.positions + offset for s, offset in zip(seqs, offsets, strict=True)])
@@ -337,25 +361,18 @@ def retrieval(figures: Figures, dataset: Dataset, block: Any, config: EvalConfig
         if not len(database):
             continue
         r = retrieval_recall(np.zeros((1, 1)), positions[q:q + 1], np.zeros((len(database), 1)), positions[database],
-                             config.retrieval_m, config.max_n, distance=d[q:q + 1, database])
+                             radius, config.max_n, distance=d[q:q + 1, database])
         if r.queries:
             counted += 1
             hits += _padded(r.recall_at, config.max_n)
             hit_pct += r.recall_at_1_percent
-    if counted:
-        _set_retrieval(figures, hits / counted, hit_pct / counted)
+    return (hits / counted, hit_pct / counted) if counted else None
 
 
 def _padded(curve: np.ndarray, n: int) -> np.ndarray:
     """An AR@1..k curve extended to 1..n (a database smaller than n: recall stays at its last value)."""
     curve = np.asarray(curve, np.float64)
     return np.concatenate([curve, np.full(n - len(curve), curve[-1] if len(curve) else 0.0)])[:n]
-
-
-def _set_retrieval(figures: Figures, curve: np.ndarray, at_1_percent: float) -> None:
-    figures.recall_at_n = [float(v) for v in curve]
-    figures.ar1 = float(curve[0])
-    figures.ar1_percent = float(at_1_percent)
 
 
 def short_name(sequence: PlaceSequence) -> str:
@@ -461,5 +478,6 @@ def _summary(fig: Figures) -> str:
     def show(v: float | None) -> str:
         return "-" if v is None else f"{v:.3f}"
 
+    more = "".join(f", AR@1 within {m} m {show(v[0])}" for m, v in fig.ar1_at_m.items())
     return (f"{fig.method}: F1max {show(fig.f1_max)}, R@1 {show(fig.recall_at_1)}, AR@1 {show(fig.ar1)}, "
-            f"AR@1% {show(fig.ar1_percent)}, {show(fig.ms_per_scan)} ms/scan {fig.note}")
+            f"AR@1% {show(fig.ar1_percent)}{more}, {show(fig.ms_per_scan)} ms/scan {fig.note}")

@@ -32,7 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a data source option, e.g. sim.scans=300 or pointnetvlad.scale_m=25 (value read as YAML)")
     parser.add_argument("--exclusion-window-s", type=float, default=30.0,
                         help="loop closure: only scans older than this match (default 30; short simulated drives: 10)")
-    parser.add_argument("--retrieval-m", type=float, default=25.0, help="retrieval: true match within this (default 25)")
+    parser.add_argument("--retrieval-m", type=float, nargs="+", default=[25.0], metavar="M",
+                        help="retrieval: true match within this (default 25); several: AR@1 and AR@1%% within each, "
+                             "from the same descriptors (the AR@N curve: the first)")
     parser.add_argument("--retrieval-exclude-s", type=float, default=0.0,
                         help="leave-one-out retrieval: leave scans of the query's own sequence this close in time out")
     parser.add_argument("--timing-scans", type=int, default=20, help="scans timed per method and dataset (median)")
@@ -98,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
                         checkpoints=parse_pairs(args.checkpoint, "--checkpoint"), params=model_params(args.param),
                         poses=args.poses,
                         data_options=data_options(args.data_option),
-                        exclusion_window_s=args.exclusion_window_s, retrieval_m=args.retrieval_m,
+                        exclusion_window_s=args.exclusion_window_s, retrieval_m=args.retrieval_m[0],
+                        more_retrieval_m=tuple(args.retrieval_m[1:]),
                         retrieval_exclude_s=args.retrieval_exclude_s, timing_scans=args.timing_scans,
                         map_closures=not args.no_map_closures, map_closures_map_m=args.map_closures_map_m,
                         num_threads=args.threads)
