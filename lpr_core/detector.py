@@ -279,10 +279,11 @@ class LoopClosureDetector:
             result.rejected = (f"only {len(prepared.points)} valid points after preprocessing "
                                f"(min_points is {self.config.min_points}; {len(scan)} decoded{invalid})")
             return result
+        reviewing = self._field_of_view_checked and self._views_review > 0
         if not self._field_of_view_checked:
             self._field_of_view_checked = True
             self._check_field_of_view(scan)
-        elif self._views_review:
+        elif reviewing:
             self._review_views(scan)
         descriptor = self.model.describe([prepared])[0]
         key = self.model.key(descriptor[None])[0]
@@ -316,6 +317,8 @@ class LoopClosureDetector:
             self._last_keyframe_pose = pose
         self.policy.accepted(pose)
         self._last_descriptor = descriptor
+        if reviewing and self._views_review:  # keyframes use up the review, not scans of a robot standing still
+            self._views_review -= 1
         result.keyframe_id = keyframe_id
         return result
 
@@ -331,8 +334,8 @@ class LoopClosureDetector:
     def _review_views(self, scan: Scan) -> None:
         """yaw_views 0 chose fewer views from the first keyframe's scan than a whole sweep gets. A spinning sensor's
         driver can start with a part sweep: if a keyframe among the next AUTO_VIEWS_REVIEW_KEYFRAMES sees a whole
-        sweep, choose again and describe the keyframes so far again from their stored clouds."""
-        self._views_review -= 1
+        sweep, choose again and describe the keyframes so far again from their stored clouds (process() counts the
+        keyframes down)."""
         seen = azimuth_coverage_deg(scan.points)
         views = views_for_field_of_view(seen)
         chosen = int(self.model.yaw_views)  # type: ignore[attr-defined]

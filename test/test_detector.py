@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lpr_core.config import load_detector_config
-from lpr_core.detector import LoopClosureDetector
+from lpr_core.detector import AUTO_VIEWS_REVIEW_KEYFRAMES, LoopClosureDetector
 from lpr_core.errors import ConfigError
 from lpr_core.geometry import azimuth_coverage_deg
 from lpr_core.io.readers import read_kitti_bin, read_kitti_poses, read_pcd
@@ -346,6 +346,20 @@ def test_yaw_views_0_chooses_again_when_the_first_keyframe_was_a_part_sweep(real
     for i in range(4):
         narrow.process(Scan(livox[f"xyz_{i:06d}"].astype(np.float32), stamp_ns=(i + 1) * SECOND))
     assert narrow.model.yaw_views == 1 and len(said) == 1
+
+
+@pytest.mark.skipif(not (CHECKPOINTS / "fgf_net.pt.json").exists(), reason="no shipped FGF-Net checkpoint")
+def test_a_robot_standing_still_after_a_part_sweep_does_not_use_up_the_choice_of_views(real_data, tmp_path):
+    """Scans skipped as not novel (no odometry, the same view again) are not keyframes: the whole sweep after
+    more of them than AUTO_VIEWS_REVIEW_KEYFRAMES still chooses two views."""
+    part, *whole = _part_sweep_then_whole(real_data)
+    detector, said = _auto_detector(tmp_path, novelty_threshold=0.2)  # FGF-Net's default 0 keeps every scan
+    assert detector.process(part).keyframe_id is not None and detector.model.yaw_views == 1
+    for k in range(AUTO_VIEWS_REVIEW_KEYFRAMES + 2):
+        still = detector.process(Scan(part.points, stamp_ns=SECOND + (k + 1) * SECOND // 10, intensity=part.intensity))
+        assert still.skipped == "not novel", still
+    assert detector.process(whole[0]).keyframe_id == 1
+    assert detector.model.yaw_views == 2 and "chose 2 instead of 1" in said[-1], said
 
 
 def test_yaw_views_0_needs_a_threshold_for_each_count_it_may_choose(tmp_path):
