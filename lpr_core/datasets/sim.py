@@ -13,13 +13,16 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from lpr_core.datasets.base import PlaceSequence
 from lpr_core.errors import ConfigError
 from lpr_core.scan import Scan
+
+if TYPE_CHECKING:
+    from lpr_core.sim import SimConfig
 
 PREFIX = "sim:"
 OPTIONS = {"scans": "scans", "camera": "camera", "randomize": "randomize", "spacing": "scan_spacing_m",
@@ -30,7 +33,7 @@ def matches(spec: str) -> bool:
     return spec.startswith(PREFIX)
 
 
-def parse(spec: str, options: dict[str, Any]):  # -> lpr_core.sim.SimConfig
+def parse(spec: str, options: dict[str, Any]) -> SimConfig:
     """The SimConfig a sim spec and its options name."""
     from lpr_core.sim import SimConfig
 

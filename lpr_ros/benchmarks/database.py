@@ -38,6 +38,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -372,7 +373,7 @@ def kill_during_saves(path: Path, runs: int, seed: int = 0, max_wait_s: float = 
         lines: list[str] = []
         said: queue.Queue[tuple[float, str | None]] = queue.Queue()
 
-        def read(out=child.stdout, lines=lines, said=said) -> None:
+        def read(out: Any = child.stdout, lines: list[str] = lines, said: queue.Queue = said) -> None:
             for line in out:
                 lines.append(line.strip())
                 said.put((time.perf_counter(), line.strip()))
