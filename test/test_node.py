@@ -225,9 +225,11 @@ def test_malformed_empty_and_nan_clouds_are_skipped_counted_and_the_node_goes_on
 
 
 def test_overload_drops_the_oldest_scans_and_keeps_memory_flat(node_factory, client, kitti_scans):
-    # RANSAC scored on 20k points of every full scan makes the node slower than the flood below
-    node = node_factory("-p", RELIABLE, "-p", "queue_size:=3", "-p", "preprocessing.ground_removal:=ransac",
-                        "-p", "preprocessing.ground_fit_points:=20000")
+    # RANSAC scored on 20k points of every full scan makes the node slower than the flood below. The reader keeps
+    # 30 (sensor-data QoS: 5): a node whose executor gets little of a loaded CPU during the flood was handed only 10
+    # scans in a CI run; the reader's last 30 still reach it after the flood, in bursts its queue of 3 cannot hold.
+    node = node_factory("-p", RELIABLE, "-p", "qos_overrides./points.subscription.depth:=30", "-p", "queue_size:=3",
+                        "-p", "preprocessing.ground_removal:=ransac", "-p", "preprocessing.ground_fit_points:=20000")
     assert client.wait_for_subscriber(), node.output()
     msg = cloud(kitti_scans[0], 0)
     rss = []
