@@ -3,7 +3,10 @@ benchmark fixture, and a simulated drive's ROS 2 bag with odometry and with KISS
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -230,3 +233,49 @@ def test_the_prepared_cache_keeps_drives_of_one_name_with_other_options_apart(tm
     one, two = (open_dataset(str(tmp_path / f / "sequence.npz"))[0] for f in ("one", "two"))
     assert one.name == two.name and cache.path(one, 0) != cache.path(two, 0)
     assert not np.allclose(cache.get(one, 0).points[:10], cache.get(two, 0).points[:10])
+
+
+_PREPARE_ONE = """
+import sys
+import lpr_core
+from lpr_core.config import load_detector_config
+from lpr_core.datasets.base import open_dataset
+from lpr_core.datasets.cache import PreparedCache
+from lpr_core.models import load_model
+model = load_model(load_detector_config(None, "scan_context"), warn=lambda text: None)
+drive = open_dataset("sim:3:vlp16", options={"sim": {"scans": 2, "camera": False}})[0]
+print(lpr_core.__file__, len(PreparedCache(sys.argv[1], model).get(drive, 1).points))
+"""
+
+
+def test_samples_prepared_by_older_code_are_not_read_after_an_upgrade(tmp_path: Path) -> None:
+    """An upgrade that changes how scans are prepared, under the same settings, prepares them again; one that changes
+    only code that does not make samples (the losses) reads them from the cache."""
+    import lpr_core
+    from lpr_core.resources import config_dir
+
+    shutil.copytree(Path(lpr_core.__file__).parent, tmp_path / "lpr_core", ignore=shutil.ignore_patterns("__pycache__"))
+    cache = tmp_path / "cache"
+
+    def prepare() -> int:
+        env = {**os.environ, "PYTHONPATH": str(tmp_path), "LPR_CONFIG_DIR": str(config_dir())}
+        out = subprocess.run([sys.executable, "-c", _PREPARE_ONE, str(cache)], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, check=True).stdout.split()
+        assert Path(out[0]).is_relative_to(tmp_path)  # the copy runs, not the installed package
+        return int(out[1])
+
+    before = prepare()
+    assert before > 100 and len(list(cache.rglob("*.npz"))) == 1
+
+    # the "upgrade": preprocessing now keeps half the points (same settings, so the same settings digest)
+    with open(tmp_path / "lpr_core" / "preprocess.py", "a", encoding="utf-8") as f:
+        f.write("\n_call = Preprocessor.__call__\n"
+                "Preprocessor.__call__ = lambda self, scan: (lambda p: replace(p, points=p.points[: len(p.points) // 2],"
+                " intensity=None))(_call(self, scan))\n")
+    assert prepare() == before // 2
+    assert len(list(cache.rglob("*.npz"))) == 2  # the old sample stays (another version may still read it)
+
+    with open(tmp_path / "lpr_core" / "train" / "losses.py", "a", encoding="utf-8") as f:
+        f.write("\n# a change that makes no sample\n")
+    assert prepare() == before // 2
+    assert len(list(cache.rglob("*.npz"))) == 2

@@ -1,15 +1,21 @@
 """Prepared samples cached on disk, keyed by the preprocessing digest, so epochs do not redo ground removal,
 sampling (or the simulator's ray casting) for every scan.
 
-    cache = PreparedCache(root, model)          # root/<preprocessing digest>/<sequence>/<index>.npz
+    cache = PreparedCache(root, model)          # root/<preprocessing digest>/<code>/<sequence>/<index>.npz
     prepared = cache.get(sequence, i)           # model.prepare(sequence.scan(i)), computed once
 
+<code> is a hash of the source that makes the sample (the sequence's reader or the simulator, the model's prepare and
+every lpr_core module they import): samples written by another version of that code are never read, so an upgrade
+that changes how scans are made or prepared under the same settings does not hand out stale samples.
 Files are written atomically; an unreadable one is recomputed and rewritten (the cache is derived data).
 """
 
 from __future__ import annotations
 
+import ast
+import functools
 import hashlib
+import importlib.util
 import os
 import re
 import zipfile
@@ -34,13 +40,63 @@ def _slug(name: str) -> str:
     return f"{readable}-{hashlib.sha256(name.encode()).hexdigest()[:10]}"
 
 
+def _source(module: str) -> Path | None:
+    """The .py file of an lpr_core module (None for a name that is not one: a class, a missing module)."""
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        return None
+    origin = spec.origin if spec is not None else None
+    return Path(origin) if origin and origin.endswith(".py") else None
+
+
+def _lpr_imports(module: str, source: Path) -> set[str]:
+    """The lpr_core modules `module` names in its source: its imports anywhere (also inside functions, relative
+    ones too) and module names in strings (lazy exports that resolve with importlib, as lpr_core.sim's do)."""
+    package = module if source.name == "__init__.py" else module.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(source.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                base = f"{parent}.{base}".rstrip(".")
+            names.add(base)
+            names.update(f"{base}.{a.name}" for a in node.names)  # `from package import module`
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and re.fullmatch(r"lpr_core(\.\w+)+", node.value):
+            names.add(node.value)
+    return {n for n in names if n.startswith("lpr_core.") and _source(n) is not None}
+
+
+@functools.cache
+def code_version(*modules: str) -> str:
+    """A short hash of the source of `modules` and of every lpr_core module they import, transitively."""
+    sources: dict[str, Path] = {}
+    todo = list(modules)
+    while todo:
+        name = todo.pop()
+        source = _source(name)
+        if name in sources or source is None:
+            continue
+        sources[name] = source
+        todo.extend(_lpr_imports(name, source) - sources.keys())
+    digest = hashlib.sha256()
+    for name in sorted(sources):
+        digest.update(name.encode() + b"\0" + sources[name].read_bytes() + b"\0")
+    return digest.hexdigest()[:12]
+
+
 class PreparedCache:
     def __init__(self, root: Path, model: DescriptorModel) -> None:
         self.model = model
         self.root = Path(root) / model.preprocessing.digest()
+        self._prepare_module = type(model).prepare.__module__  # the module whose prepare() this model runs
 
     def path(self, sequence: PlaceSequence, index: int) -> Path:
-        return self.root / _slug(sequence.cache_key) / f"{index:07d}.npz"
+        code = code_version(type(sequence).__module__, self._prepare_module)
+        return self.root / code / _slug(sequence.cache_key) / f"{index:07d}.npz"
 
     def get(self, sequence: PlaceSequence, index: int) -> PreparedScan:
         path = self.path(sequence, index)
