@@ -7,9 +7,13 @@ data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:
        "sim:112:hdl64:loop", "sim:113:vlp16:figure8", "sim:114:os128:loop", "sim:115:hdl64:figure8",
        "sim:116:vlp16:loop", "sim:117:os128:figure8", "sim:118:hdl64:reverse", "sim:119:os128:reverse",
        "sim:120:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/00/poses.txt", "sim:121:vlp16:kitti:../shared/data/real/kitti_odometry/sequences/02/poses.txt",
-       "sim:122:os128:kitti:../shared/data/real/kitti_odometry/sequences/05/poses.txt", "sim:123:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/06/poses.txt"]
-                                  # 24 drives of 300 scans: tours, loops, figure-eights, out-and-back, KITTI paths
-                                  # (08's is held out for lpr eval); twelve tours before
+       "sim:122:os128:kitti:../shared/data/real/kitti_odometry/sequences/05/poses.txt", "sim:123:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/06/poses.txt",
+       "sim:100:vlp16@1700001000", "sim:101:os128@1700001000", "sim:102:hdl64@1700001000", "sim:103:vlp16@1700001000", "sim:104:hdl64@1700001000", "sim:105:os128@1700001000",
+       "sim:106:vlp16@1700001000", "sim:107:hdl64@1700001000", "sim:108:os128@1700001000", "sim:109:vlp16@1700001000", "sim:110:hdl64@1700001000", "sim:111:os128@1700001000"]
+                                  # 36 drives of 300 scans: tours, loops, figure-eights, out-and-back, KITTI paths
+                                  # (08's is held out for lpr eval), and a second session of each tour world by another
+                                  # sensor, so that positive pairs span two sensors (the 24 drives before gave none: the
+                                  # previous checkpoint's cross-sensor AR@1 was 0.226, README "Across sensors")
 validation: ["sim:901:hdl64", "sim:904:os128:loop"]   # held out: two worlds and two sensors, never trained on
 sim: {scans: 300, camera: false, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
