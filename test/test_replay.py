@@ -67,10 +67,11 @@ def test_the_live_node_reports_what_replay_reports(drive_dir, ros_domain, tmp_pa
     replayed = lpr("replay", str(drive_dir / "bag"), "-p", WINDOW, "--out", str(tmp_path / "replay.csv"), "--no-progress")
     assert replayed.returncode == 0, replayed.stderr
     # equality, not speed: no scan or odometry is dropped (reliable, deep reader histories, a long queue), and a scan
-    # waits long enough for the odometry past its sweep that a loaded machine does not change its pose
+    # waits long enough for the odometry past its sweep that a loaded machine does not change its pose (1 s once
+    # fell short in CI: one scan more than the last went without it; only the last scan waits the full 5 s)
     lossless = [f"qos_overrides./{topic}.subscription.{policy}" for topic in ("points", "odom")
                 for policy in ("reliability:=reliable", "depth:=500")]
-    node = NodeProcess(["-p", "exclusion_window_s:=10.0", "-p", "queue_size:=300", "-p", "sync_wait_s:=1.0",
+    node = NodeProcess(["-p", "exclusion_window_s:=10.0", "-p", "queue_size:=300", "-p", "sync_wait_s:=5.0",
                         *[arg for override in lossless for arg in ("-p", override)]], tmp_path / "node.log")
     client = RosClient()
     try:
