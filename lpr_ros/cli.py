@@ -1,4 +1,4 @@
-"""`lpr`: the command-line tools (sim, replay, play, descriptors, bench). Each subcommand is one module in
+"""`lpr`: the command-line tools (sim, replay, train, eval, cache, bench, ...). Each subcommand is one module in
 lpr_ros/commands/ with HELP, add_arguments(parser) and run(args) -> exit code; heavy imports stay inside run()."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import sys
 from lpr_core.errors import LprError
 
 COMMANDS = ("sim", "replay", "play", "descriptors", "models", "train", "calibrate", "eval", "detect", "graph", "db",
-            "bench")
+            "cache", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -279,3 +279,39 @@ def test_samples_prepared_by_older_code_are_not_read_after_an_upgrade(tmp_path: 
         f.write("\n# a change that makes no sample\n")
     assert prepare() == before // 2
     assert len(list(cache.rglob("*.npz"))) == 2
+
+
+def test_lpr_cache_lists_the_folders_and_prune_deletes_only_those_this_version_never_reads(tmp_path: Path) -> None:
+    from lpr_core.config import load_detector_config
+    from lpr_core.datasets.cache import PreparedCache
+    from lpr_core.models import load_model
+
+    model = load_model(load_detector_config(None, "scan_context"), warn=lambda text: None)
+    cache = PreparedCache(tmp_path, model)
+    drive = open_dataset("sim:3:vlp16", options={"sim": {"scans": 2, "camera": False}})[0]
+    cache.get(drive, 1)
+    current = cache.path(drive, 1)
+    written = current.stat().st_mtime_ns
+    digest = tmp_path / model.preprocessing.digest()
+    older = digest / "0123456789ab" / current.parent.name  # what an earlier version of the code wrote
+    older.mkdir(parents=True)
+    shutil.copy(current, older / current.name)
+    unlayered = digest / f"sim_3_vlp16-{'a' * 10}"  # the layout before the code level
+    unlayered.mkdir()
+    shutil.copy(current, unlayered / current.name)
+    (tmp_path / "notes.txt").write_text("not the cache's")
+    lpr = [str(Path(sys.executable).parent / "lpr"), "cache", "--root", str(tmp_path)]
+
+    listed = subprocess.run(lpr, capture_output=True, text=True, check=True).stdout
+    rows = {line.split()[0]: line for line in listed.splitlines()[:-1]}
+    assert "current" in rows[str(current.parent.parent.relative_to(tmp_path))]
+    assert "stale" in rows[str(older.parent.relative_to(tmp_path))] and "stale" in rows[str(unlayered.relative_to(tmp_path))]
+    assert "not a cache folder" in rows["notes.txt"]
+    assert "3 folder(s)" in listed and "2 stale" in listed and "--prune" in listed
+    assert older.exists() and unlayered.exists()  # listing deletes nothing
+
+    pruned = subprocess.run([*lpr, "--prune"], capture_output=True, text=True, check=True).stdout
+    assert "deleted 2" in pruned
+    assert not older.parent.exists() and not unlayered.exists() and (tmp_path / "notes.txt").exists()
+    cache.get(drive, 1)  # the current sample is still read, not prepared again
+    assert current.stat().st_mtime_ns == written

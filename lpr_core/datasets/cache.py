@@ -8,6 +8,7 @@ sampling (or the simulator's ray casting) for every scan.
 every lpr_core module they import): samples written by another version of that code are never read, so an upgrade
 that changes how scans are made or prepared under the same settings does not hand out stale samples.
 Files are written atomically; an unreadable one is recomputed and rewritten (the cache is derived data).
+`lpr cache` lists the folders and which this version reads; `lpr cache --prune` deletes the others.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import importlib.util
 import os
 import re
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +88,84 @@ def code_version(*modules: str) -> str:
     for name in sorted(sources):
         digest.update(name.encode() + b"\0" + sources[name].read_bytes() + b"\0")
     return digest.hexdigest()[:12]
+
+
+def current_code_versions() -> set[str]:
+    """The <code> folder names this version writes: each sequence reader's module with each model's prepare."""
+    import pkgutil
+
+    import lpr_core.datasets
+    from lpr_core.models import REGISTRY, model_class
+
+    for info in pkgutil.iter_modules(lpr_core.datasets.__path__, "lpr_core.datasets."):
+        try:
+            importlib.import_module(info.name)
+        except ImportError:  # a reader whose optional dependency is missing writes no samples here
+            continue
+    readers, todo = set(), list(PlaceSequence.__subclasses__())
+    while todo:
+        cls = todo.pop()
+        readers.add(cls.__module__)
+        todo.extend(cls.__subclasses__())
+    prepares = set()
+    for name in REGISTRY:
+        try:
+            prepares.add(model_class(name).prepare.__module__)
+        except ImportError:
+            continue
+    return {code_version(reader, prepare) for reader in readers for prepare in prepares}
+
+
+@dataclass
+class CacheFolder:
+    """One `root/<preprocessing digest>/<code>` folder of a cache root (or a folder of the layout before <code>)."""
+
+    path: Path
+    current: bool  # written by this version's code: its samples are read; otherwise never read again
+    sequences: int
+    files: int
+    bytes: int
+
+
+def cache_folders(root: Path) -> tuple[list[CacheFolder], list[Path]]:
+    """The cache's folders under `root`, and the entries that are not cache folders (left alone by prune)."""
+    current = current_code_versions()
+    folders, unknown = [], []
+    for digest in sorted(Path(root).iterdir()) if Path(root).is_dir() else []:
+        if not (digest.is_dir() and _DIGEST.fullmatch(digest.name)):
+            unknown.append(digest)
+            continue
+        for child in sorted(digest.iterdir()):
+            if child.is_dir() and _CODE.fullmatch(child.name):
+                files = [f for f in child.rglob("*") if f.is_file()]
+                sequences = sum(1 for s in child.iterdir() if s.is_dir())
+                folders.append(CacheFolder(child, child.name in current, sequences, len(files),
+                                           sum(f.stat().st_size for f in files)))
+            elif child.is_dir() and _SLUG.fullmatch(child.name):  # before <code>: root/<digest>/<sequence>/
+                files = [f for f in child.rglob("*") if f.is_file()]
+                folders.append(CacheFolder(child, False, 1, len(files), sum(f.stat().st_size for f in files)))
+            else:
+                unknown.append(child)
+    return folders, unknown
+
+
+def prune(folders: list[CacheFolder]) -> int:
+    """Delete the folders not written by this version (their samples are never read again); the bytes freed."""
+    import shutil
+
+    freed = 0
+    for folder in folders:
+        if not folder.current:
+            shutil.rmtree(folder.path)
+            freed += folder.bytes
+            if not any(folder.path.parent.iterdir()):
+                folder.path.parent.rmdir()
+    return freed
+
+
+_DIGEST = re.compile(r"[0-9a-f]{16}")
+_CODE = re.compile(r"[0-9a-f]{12}")
+_SLUG = re.compile(r".*-[0-9a-f]{10}")
 
 
 class PreparedCache:
