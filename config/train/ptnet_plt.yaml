@@ -2,27 +2,34 @@
 # Simulated drives only (the shipped checkpoint must not be trained on KITTI/MulRan, CC BY-NC-SA): three sensors,
 # randomised mounts, noise, intensity scales, parked cars, vegetation and traffic, so it cannot learn the simulator.
 model: ptnet_plt
-data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64"]
-                                  # four worlds of 500 with mixed batches: the shipped run. Twelve worlds of 300 with
-                                  # one-drive batches (as the other three; commit 3c08ee6) validated at 0.56 / 0.47
-                                  # (recall@1 / F1max at yaw_views 2, epoch 2 of 6 with patience 4), below this
-                                  # checkpoint's 0.68 / 0.615 at two views: not shipped. FGF-Net's 24 drives of 300 in
-                                  # mixed batches, validated on 901 + 904 with patience 3 (63518db, 280 steps, 43.5 min),
-                                  # peaked at epoch 4 with 0.827 / 0.741, below this checkpoint's 0.835 / 0.799 there
-                                  # (lpr calibrate --yaw-views 2 on those two worlds): not shipped either
-validation: ["sim:901:hdl64"]     # held out: another world, never trained on (lpr eval reports on sim:900)
-sim: {scans: 500, camera: false, randomize: true}
+data: ["sim:100:hdl64", "sim:101:vlp16", "sim:102:os128", "sim:103:hdl64", "sim:104:os128", "sim:105:vlp16",
+       "sim:106:hdl64", "sim:107:os128", "sim:108:vlp16", "sim:109:hdl64", "sim:110:os128", "sim:111:vlp16",
+       "sim:112:hdl64:loop", "sim:113:vlp16:figure8", "sim:114:os128:loop", "sim:115:hdl64:figure8",
+       "sim:116:vlp16:loop", "sim:117:os128:figure8", "sim:118:hdl64:reverse", "sim:119:os128:reverse",
+       "sim:120:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/00/poses.txt", "sim:121:vlp16:kitti:../shared/data/real/kitti_odometry/sequences/02/poses.txt",
+       "sim:122:os128:kitti:../shared/data/real/kitti_odometry/sequences/05/poses.txt", "sim:123:hdl64:kitti:../shared/data/real/kitti_odometry/sequences/06/poses.txt",
+       "sim:100:vlp16@1700001000", "sim:101:os128@1700001000", "sim:102:hdl64@1700001000", "sim:103:vlp16@1700001000", "sim:104:hdl64@1700001000", "sim:105:os128@1700001000",
+       "sim:106:vlp16@1700001000", "sim:107:hdl64@1700001000", "sim:108:os128@1700001000", "sim:109:vlp16@1700001000", "sim:110:hdl64@1700001000", "sim:111:os128@1700001000"]
+                                  # 36 drives of 300 scans, as fgf_net.yaml: tours, loops, figure-eights, out-and-back,
+                                  # KITTI paths (08's is held out for lpr eval), and a second session of each tour world
+                                  # by another sensor, so that positive pairs span two sensors; mixed batches, as the
+                                  # previous checkpoint's run (four worlds of 500, d668230: 80 steps; on 901 + 904 at two
+                                  # views 0.835 / 0.799). Earlier tries that did not beat it: twelve worlds of 300 in
+                                  # one-drive batches (3c08ee6: 0.56 / 0.47 on 901), the first 24 of these drives
+                                  # (63518db: 0.827 / 0.741, 160 steps). This config's run: doc/training_history.md
+validation: ["sim:901:hdl64", "sim:904:os128:loop"]   # held out: two worlds and two sensors, never trained on
+sim: {scans: 300, camera: false, randomize: true}
 validation_sim: {scans: 800}      # the whole default tour: three revisits, one driven in reverse
 positive_m: 4.0                   # loop-closure protocol: same place within 3-5 m ...
 negative_m: 20.0                  # ... different beyond 20 m
 batch_size: 16
 pairs_per_anchor: 1
 epochs: 20
-steps_per_epoch: 40                # a validation every 40 steps: the checkpoint is the best validated epoch
+steps_per_epoch: 100               # a validation every 100 steps (a 2-view validation of 901 + 904 takes minutes)
 lr: 0.0003                        # [C] the paper gives none
 weight_decay: 0.0001
 time_budget_min: 60
-patience: 2                       # stop two validated epochs after the best (the shipped run was stopped by hand so)
+patience: 3                       # stop three validated epochs after the best
 validation_window_s: 10.0
 loss: {name: triplet, margin: 0.2}   # [P] triplet margin loss; margin [C]
 augment: {rotation_deg: 180.0, unit: 50.0}   # full yaw; metric points: jitter and translation in units of 50 m
