@@ -136,16 +136,15 @@ def cache_folders(root: Path) -> tuple[list[CacheFolder], list[Path]]:
             unknown.append(digest)
             continue
         for child in sorted(digest.iterdir()):
-            if child.is_dir() and _CODE.fullmatch(child.name):
-                files = [f for f in child.rglob("*") if f.is_file()]
-                sequences = sum(1 for s in child.iterdir() if s.is_dir())
-                folders.append(CacheFolder(child, child.name in current, sequences, len(files),
-                                           sum(f.stat().st_size for f in files)))
-            elif child.is_dir() and _SLUG.fullmatch(child.name):  # before <code>: root/<digest>/<sequence>/
-                files = [f for f in child.rglob("*") if f.is_file()]
-                folders.append(CacheFolder(child, False, 1, len(files), sum(f.stat().st_size for f in files)))
-            else:
+            coded = child.is_dir() and _CODE.fullmatch(child.name)
+            # a <code> folder, or a <sequence> folder of the layout before <code> (stale)
+            if not (coded or (child.is_dir() and _SLUG.fullmatch(child.name))):
                 unknown.append(child)
+                continue
+            files = [f for f in child.rglob("*") if f.is_file()]
+            sequences = sum(1 for s in child.iterdir() if s.is_dir()) if coded else 1
+            folders.append(CacheFolder(child, bool(coded) and child.name in current, sequences, len(files),
+                                       sum(f.stat().st_size for f in files)))
     return folders, unknown
 
 
