@@ -39,3 +39,6 @@ freeze_batchnorm: true            # [C] untrained, in training mode, its batch s
                                   # validation_yaw_views: 1: loss 0.79 -> 0.41-0.52, kept epoch 5 of 8 (30-min budget):
                                   # 0.555 / 0.400 at one view, 0.580 / 0.430 at two (shipped: 0.565 / 0.349, 0.595 /
                                   # 0.390); held out no better (tour 0.545 / 0.580 vs 0.547 / 0.611; README). Not shipped
+                                  # Tried: that, on gcp_net.yaml's 36 drives and two validation worlds, 50-step epochs:
+                                  # untrained 0.640 / 0.631; best 0.677 / 0.569 (lr 5e-4), 0.665 / 0.568 (lr 1e-4), the
+                                  # distances shrinking (doc/training_history.md). Not shipped
