@@ -219,3 +219,37 @@ def test_lpr_calibrate_records_a_threshold_per_yaw_views_that_the_node_takes(tin
                  "--threads", "1"]) != 0
     assert "gcp_net.pt.json is unreadable" in capsys.readouterr().err
     assert Path(f"{checkpoint}.json").read_text() == "{not json"
+
+
+def test_training_at_two_views_embeds_a_scan_turned_180_degrees_as_the_scan_and_trains(
+        tiny_config: Path, tmp_path: Path) -> None:
+    import torch
+
+    from lpr_core.preprocess import turned_about_sensor
+    from lpr_core.sim import SimConfig, simulate_drive
+    from lpr_core.train.trainer import embed_for_training
+
+    # fgf_net: its descriptor is a function of the point set (gcp_net's eval-mode pooling subset is not: config/gcp_net.yaml)
+    model = load_model(load_detector_config(None, "fgf_net", {"checkpoint": "none", "distance_threshold": 1.0}),
+                       warn=lambda t: None)
+    model.network.eval()
+    scan = simulate_drive(SimConfig(seed=5, scans=2, sensor="vlp16")).frame(0).scan
+    prepared = model.prepare(scan)
+    turned = turned_about_sensor(prepared, np.pi)
+    with torch.no_grad():
+        one = embed_for_training(model, [prepared, turned], 1)
+        two = embed_for_training(model, [prepared, turned], 2)
+    assert torch.linalg.norm(one[0] - one[1]) > 1e-3  # the network alone tells the turned copy apart
+    assert torch.linalg.norm(two[0] - two[1]) < 1e-4 * torch.linalg.norm(two[0])  # the node's two-view sum does not
+    assert model.yaw_views == load_detector_config(None, "fgf_net", {}).yaw_views  # the model's own count is back
+
+    tiny_config.write_text(yaml.safe_dump({**TINY, "train_yaw_views": 2, "epochs": 1}))
+    out = tmp_path / "run"
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
+                 "--threads", "1"]) == 0
+    sidecar = json.loads((out / "gcp_net.pt.json").read_text())
+    assert sidecar["training"]["config"]["train_yaw_views"] == 2
+    assert all(np.isfinite(float(r["loss"])) for r in csv.DictReader((out / "steps.csv").open()))
+    tiny_config.write_text(yaml.safe_dump({**TINY, "train_yaw_views": 0}))
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--out", str(tmp_path / "bad"),
+                 "--no-progress", "--threads", "1"]) == 2

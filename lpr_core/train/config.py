@@ -43,6 +43,9 @@ class TrainConfig:
     validation_window_s: float = 10.0  # loop-closure validation: matches older than this
     validation_yaw_views: int = 0  # validate each epoch at this many views (0: the node's yaw_views); when it differs,
     # the kept checkpoint is calibrated for the node's count at the end (one validation instead of one an epoch)
+    train_yaw_views: int = 1  # embed each training scan as the node does with yaw_views V: the sum of V copies turned
+    # by k x 360 / V degrees, so the loss sees the node's descriptor (2: a 180-degree turn changes nothing, and
+    # augment.rotation_deg 90 then covers every heading); V times the cost of a step
     multistage_chunk: int = 0  # > 0: embed without grad, then backprop in chunks of this many clouds (MinkLoc3Dv2)
     freeze_batchnorm: bool = False  # train with every BatchNorm in eval mode (its initial statistics): for a network
     # whose batch statistics drown the place signal at batch 16 (MPOE-Net: positives as far apart as negatives)
@@ -59,6 +62,8 @@ class TrainConfig:
             raise ConfigError(f"loss.name must be one of {', '.join(LOSSES)}, not {self.loss.name!r}")
         if self.validation_yaw_views < 0:
             raise ConfigError(f"validation_yaw_views must be >= 0 (0: the node's yaw_views), got {self.validation_yaw_views}")
+        if self.train_yaw_views < 1:
+            raise ConfigError(f"train_yaw_views must be >= 1 (1: the network's own descriptor), got {self.train_yaw_views}")
         if self.patience < 0:
             raise ConfigError(f"patience must be >= 0 (0: no early stop), got {self.patience}")
         if self.batch_size < 2 or self.epochs < 1:

@@ -22,6 +22,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import DescriptorModel, load_model
 from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel
+from lpr_core.preprocess import PreparedScan
 from lpr_core.train.augment import augment
 from lpr_core.train.config import TrainConfig
 from lpr_core.train.losses import compute_loss
@@ -281,25 +283,34 @@ def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress:
                 bar.update(1)
 
 
+def embed_for_training(model: TorchDescriptorModel, prepared: Sequence[PreparedScan], views: int) -> torch.Tensor:
+    """B x D training embeddings (with grad): the network's own, or with views > 1 the node's yaw_views sum."""
+    if views <= 1:
+        return model.embed(model.to_tensors(prepared))
+    with model.trying_yaw_views(views):
+        return model.embed_views(prepared)
+
+
 def _step(model: TorchDescriptorModel, optimiser: torch.optim.Optimizer, prepared: list, positive: torch.Tensor,
           negative: torch.Tensor, config: TrainConfig) -> tuple[float, dict[str, float]]:
     """One optimiser step; with multistage_chunk, the MinkLoc3Dv2 way (embed without grad, loss gradient w.r.t.
     the embeddings, then recompute chunk by chunk with grad and backpropagate that gradient)."""
     optimiser.zero_grad(set_to_none=True)
     if config.multistage_chunk <= 0:
-        embeddings = model.embed(model.to_tensors(prepared))
+        embeddings = embed_for_training(model, prepared, config.train_yaw_views)
         loss, info = compute_loss(embeddings, positive, negative, config.loss)
         loss.backward()
     else:
         with torch.no_grad():
-            embeddings = torch.cat([model.embed(model.to_tensors(prepared[i:i + config.multistage_chunk]))
+            embeddings = torch.cat([embed_for_training(model, prepared[i:i + config.multistage_chunk],
+                                                       config.train_yaw_views)
                                     for i in range(0, len(prepared), config.multistage_chunk)])
         embeddings.requires_grad_(True)
         loss, info = compute_loss(embeddings, positive, negative, config.loss)
         loss.backward()
         grad = embeddings.grad
         for i in range(0, len(prepared), config.multistage_chunk):
-            chunk = model.embed(model.to_tensors(prepared[i:i + config.multistage_chunk]))
+            chunk = embed_for_training(model, prepared[i:i + config.multistage_chunk], config.train_yaw_views)
             chunk.backward(grad[i:i + config.multistage_chunk])
     torch.nn.utils.clip_grad_norm_(model.network.parameters(), 10.0)
     optimiser.step()
