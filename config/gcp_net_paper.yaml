@@ -53,7 +53,7 @@
       conv4_channels: 1024          # [R] 256 points
       pool_rate: 4                  # [R 3dgcn] graph max-pool keeps 1/4 of the points
       pool_neighbors: 4             # [R 3dgcn] max over the 4 nearest other points
-      pool_order: hash              # [C] eval-mode pooling keeps prefixes of a coordinate-hash order (random-like) or fps
+      pool_order: fps               # [C] eval-mode pooling keeps prefixes of an FPS order, or of a coordinate hash (random-like)
       clusters: 64                  # [P] NetVLAD clusters
       fc_rank: 0                    # [C] 0: full NetVLAD FC; r > 0: low-rank FC through r
       gating: true                  # [P/R] context gating after the NetVLAD FC

@@ -211,3 +211,26 @@ def test_gcp_net_descriptor_ignores_point_order_and_pooling_is_random_only_in_tr
     second = model.embed(inputs)
     assert not torch.allclose(first, second)  # training draws new pooling subsets
     net.eval()
+
+
+@pytest.mark.parametrize("order", ["fps", "hash"])
+def test_gcp_net_descriptor_under_a_float_level_change_of_the_points_stays_with_fps_and_moves_with_hash(order):
+    """Points one float step away (as a scan turned by 180 degrees twice is): the FPS order keeps the same points
+    for the eval-mode pooling, the coordinate hash draws another subset (and, on the shipped checkpoint, moves
+    the descriptor by about its calibrated threshold: doc/training_history.md, GCP-Net)."""
+    from lpr_core.models.gcp_net import GCPNet, GCPNetParams
+    from lpr_core.preprocess import PreparedScan, PreprocessConfig
+
+    params = GCPNetParams(input_points=512, surface_channels=8, conv1_channels=8, conv2_channels=8, conv3_channels=8,
+                          conv4_channels=16, clusters=4, descriptor_dim=16, pool_order=order)
+    model = GCPNet(params, PreprocessConfig(sampling="random", num_points=512, normalize=True))
+    model.use_untrained_weights()
+    points = np.random.default_rng(8).uniform(-1, 1, (512, 3)).astype(np.float32)
+    scan = PreparedScan(points=points, intensity=None, stamp_ns=0)
+    back = PreparedScan(points=np.nextafter(points, np.float32(2)), intensity=None, stamp_ns=0)
+    assert 0 < np.abs(back.points - points).max() < 1e-6
+    a, b = model.describe([scan]), model.describe([back])
+    if order == "fps":
+        assert np.linalg.norm(a - b) < 1e-4
+    else:
+        assert np.linalg.norm(a - b) > 1e-3

@@ -10,8 +10,10 @@ Each level builds its own kNN graph (neighbours exclude the point itself); each 
 them. The paper-size head (64 clusters x 1024-d into a 256-d FC, 16.8M parameters, 67 MB) is
 config/gcp_net_paper.yaml; the default (16 clusters x 512-d, full FC, 2.5M parameters, < 10 MB) fits a shipped
 checkpoint. Pooling keeps a random subset in training (as the paper) and, in eval mode, a prefix of the order
-to_tensors gives the points: `hash_order` (default; a uniform random subset fixed by the point set) or an FPS
-order, so the descriptor does not depend on the order of the points.
+to_tensors gives the points, so the descriptor does not depend on the order of the points: an FPS order (default)
+or `hash_order` (a uniform random subset fixed by the exact coordinates: a float-level change of the input, such as
+turning a scan by 180 degrees twice, draws another subset, and the shipped checkpoint's descriptors then move by
+about its calibrated threshold; FPS keeps the same, evenly spread points).
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ class GCPNetParams(ModelParams):
     conv4_channels: int = 512  # [C] at 256 points (1024 [R]); the NetVLAD feature size
     pool_rate: int = 4  # [R 3dgcn] each graph max-pool keeps 1/4 of the points
     pool_neighbors: int = 4  # [R 3dgcn] max over the 4 nearest other points
-    pool_order: PoolOrder = "hash"  # [C] which points eval-mode pooling keeps: hash (random-like) or fps prefixes
+    pool_order: PoolOrder = "fps"  # [C] which points eval-mode pooling keeps: fps prefixes or hash (random-like)
     clusters: int = 16  # [C] NetVLAD clusters (64 [P]); 16 x 512 into a full FC keeps the checkpoint < 10 MB
     fc_rank: int = 0  # [C] 0: full NetVLAD FC; r > 0: two factors through rank r (smaller checkpoints)
     gating: bool = True  # [P/R PointNetVLAD] context gating after the NetVLAD FC
@@ -73,13 +75,12 @@ class GCPNetwork(nn.Module):
     def __init__(self, p: GCPNetParams) -> None:
         super().__init__()
         self.neighbors = p.neighbors
-        random_pool = p.pool_order == "hash"  # FPS prefixes are deterministic: training keeps them too
         self.surface = SurfaceConv(p.surface_channels, p.supports)
         self.conv1 = GraphConv(p.surface_channels, p.conv1_channels, p.supports)
-        self.pool1 = GraphMaxPool(p.pool_rate, p.pool_neighbors, random_in_training=random_pool)
+        self.pool1 = GraphMaxPool(p.pool_rate, p.pool_neighbors)
         self.conv2 = GraphConv(p.conv1_channels, p.conv2_channels, p.supports)
         self.conv3 = GraphConv(p.conv2_channels, p.conv3_channels, p.supports)
-        self.pool2 = GraphMaxPool(p.pool_rate, p.pool_neighbors, random_in_training=random_pool)
+        self.pool2 = GraphMaxPool(p.pool_rate, p.pool_neighbors)
         self.conv4 = GraphConv(p.conv3_channels, p.conv4_channels, p.supports)
         self.vlad = NetVLAD(p.conv4_channels, p.clusters, p.descriptor_dim, gating=p.gating, fc_rank=p.fc_rank or None)
 
