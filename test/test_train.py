@@ -229,7 +229,7 @@ def test_training_at_two_views_embeds_a_scan_turned_180_degrees_as_the_scan_and_
     from lpr_core.sim import SimConfig, simulate_drive
     from lpr_core.train.trainer import embed_for_training
 
-    # fgf_net: its descriptor is a function of the point set (gcp_net's eval-mode pooling subset is not: config/gcp_net.yaml)
+    # fgf_net: a small network whose turned copy embeds well apart at one view (untrained gcp_net's barely does)
     model = load_model(load_detector_config(None, "fgf_net", {"checkpoint": "none", "distance_threshold": 1.0}),
                        warn=lambda t: None)
     model.network.eval()

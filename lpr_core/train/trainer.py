@@ -284,9 +284,7 @@ def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress:
 
 
 def embed_for_training(model: TorchDescriptorModel, prepared: Sequence[PreparedScan], views: int) -> torch.Tensor:
-    """B x D training embeddings (with grad): the network's own, or with views > 1 the node's yaw_views sum."""
-    if views <= 1:
-        return model.embed(model.to_tensors(prepared))
+    """B x D training embeddings (with grad), as the node describes with yaw_views `views` (1: the network's own)."""
     with model.trying_yaw_views(views):
         return model.embed_views(prepared)
 
