@@ -57,6 +57,7 @@
       pool_rate: 4                  # [R 3dgcn] graph max-pool keeps 1/4 of the points
       pool_neighbors: 4             # [R 3dgcn] max over the 4 nearest other points
       pool_order: fps               # [C] eval-mode pooling keeps prefixes of an FPS order, or of a coordinate hash (random-like)
+      train_pooling: random         # [P] training pools random subsets (the paper); prefix: the eval-mode prefixes too
       clusters: 16                  # [C] NetVLAD clusters; 64 [P] in the paper file
       fc_rank: 0                    # [C] 0: full NetVLAD FC; r > 0: low-rank FC through r
       gating: true                  # [P/R] context gating after the NetVLAD FC

@@ -189,12 +189,15 @@ def test_hash_order_refuses_empty_points():
         hash_order(np.zeros((0, 3), np.float32))
 
 
-def test_gcp_net_descriptor_ignores_point_order_and_pooling_is_random_only_in_training():
+@pytest.mark.parametrize("train_pooling", ["random", "prefix"])
+def test_gcp_net_descriptor_ignores_point_order_and_pooling_is_random_only_in_training(train_pooling):
+    """Eval mode pools the prefixes of to_tensors' order; training pools random subsets (the paper), or with
+    train_pooling: prefix the same prefixes, so that two training passes over one batch agree."""
     from lpr_core.models.gcp_net import GCPNet, GCPNetParams
     from lpr_core.preprocess import PreparedScan, PreprocessConfig
 
     params = GCPNetParams(input_points=512, surface_channels=8, conv1_channels=8, conv2_channels=8, conv3_channels=8,
-                          conv4_channels=16, clusters=4, descriptor_dim=16)
+                          conv4_channels=16, clusters=4, descriptor_dim=16, train_pooling=train_pooling)
     pre = PreprocessConfig(sampling="random", num_points=512, normalize=True)
     model = GCPNet(params, pre)
     model.use_untrained_weights()
@@ -209,8 +212,20 @@ def test_gcp_net_descriptor_ignores_point_order_and_pooling_is_random_only_in_tr
     torch.manual_seed(0)
     first = model.embed(inputs)
     second = model.embed(inputs)
-    assert not torch.allclose(first, second)  # training draws new pooling subsets
+    if train_pooling == "random":
+        assert not torch.allclose(first, second)  # training draws new pooling subsets
+    else:
+        torch.testing.assert_close(first, second, rtol=0, atol=1e-6)
     net.eval()
+
+
+def test_gcp_net_refuses_an_unknown_pooling_mode():
+    from lpr_core.models.gcp_net import GCPNetParams
+
+    with pytest.raises(ConfigError, match="train_pooling must be random or prefix"):
+        GCPNetParams(train_pooling="fps")
+    with pytest.raises(ConfigError, match="pool_order must be fps or hash"):
+        GCPNetParams(pool_order="random")
 
 
 @pytest.mark.parametrize("order", ["fps", "hash"])

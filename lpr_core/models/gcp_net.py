@@ -13,7 +13,8 @@ checkpoint. Pooling keeps a random subset in training (as the paper) and, in eva
 to_tensors gives the points, so the descriptor does not depend on the order of the points: an FPS order (default)
 or `hash_order` (a uniform random subset fixed by the exact coordinates: a float-level change of the input, such as
 turning a scan by 180 degrees twice, draws another subset, and the shipped checkpoint's descriptors then move by
-about its calibrated threshold; FPS keeps the same, evenly spread points).
+about its calibrated threshold; FPS keeps the same, evenly spread points). `train_pooling: prefix` pools those
+prefixes in training as well, so training sees the subsets inference uses.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from lpr_core.nn.sampling import fps_permutation
 from lpr_core.preprocess import PreparedScan
 
 PoolOrder = Literal["hash", "fps"]
+TrainPooling = Literal["random", "prefix"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,7 @@ class GCPNetParams(ModelParams):
     pool_rate: int = 4  # [R 3dgcn] each graph max-pool keeps 1/4 of the points
     pool_neighbors: int = 4  # [R 3dgcn] max over the 4 nearest other points
     pool_order: PoolOrder = "fps"  # [C] which points eval-mode pooling keeps: fps prefixes or hash (random-like)
+    train_pooling: TrainPooling = "random"  # [P] training pools random subsets; prefix: the eval-mode prefixes too
     clusters: int = 16  # [C] NetVLAD clusters (64 [P]); 16 x 512 into a full FC keeps the checkpoint < 10 MB
     fc_rank: int = 0  # [C] 0: full NetVLAD FC; r > 0: two factors through rank r (smaller checkpoints)
     gating: bool = True  # [P/R PointNetVLAD] context gating after the NetVLAD FC
@@ -60,6 +63,10 @@ class GCPNetParams(ModelParams):
                      "conv3_channels", "conv4_channels", "pool_rate", "pool_neighbors", "clusters", "descriptor_dim"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"gcp_net.{name} must be >= 1, got {getattr(self, name)}")
+        if self.pool_order not in ("hash", "fps"):
+            raise ConfigError(f"gcp_net.pool_order must be fps or hash, got {self.pool_order!r}")
+        if self.train_pooling not in ("random", "prefix"):
+            raise ConfigError(f"gcp_net.train_pooling must be random or prefix, got {self.train_pooling!r}")
         if self.fc_rank < 0:
             raise ConfigError(f"gcp_net.fc_rank must be >= 0 (0: full FC), got {self.fc_rank}")
         if self.pool_neighbors > self.neighbors:
@@ -77,10 +84,11 @@ class GCPNetwork(nn.Module):
         self.neighbors = p.neighbors
         self.surface = SurfaceConv(p.surface_channels, p.supports)
         self.conv1 = GraphConv(p.surface_channels, p.conv1_channels, p.supports)
-        self.pool1 = GraphMaxPool(p.pool_rate, p.pool_neighbors)
+        random_subsets = p.train_pooling == "random"
+        self.pool1 = GraphMaxPool(p.pool_rate, p.pool_neighbors, random_in_training=random_subsets)
         self.conv2 = GraphConv(p.conv1_channels, p.conv2_channels, p.supports)
         self.conv3 = GraphConv(p.conv2_channels, p.conv3_channels, p.supports)
-        self.pool2 = GraphMaxPool(p.pool_rate, p.pool_neighbors)
+        self.pool2 = GraphMaxPool(p.pool_rate, p.pool_neighbors, random_in_training=random_subsets)
         self.conv4 = GraphConv(p.conv3_channels, p.conv4_channels, p.supports)
         self.vlad = NetVLAD(p.conv4_channels, p.clusters, p.descriptor_dim, gating=p.gating, fc_rank=p.fc_rank or None)
 
