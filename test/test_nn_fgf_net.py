@@ -17,7 +17,7 @@ from lpr_core.nn.edgeconv import EdgeConv
 from lpr_core.nn.neighbors import knn
 from lpr_core.nn.sampling import fps_order
 from lpr_core.nn.sparse_conv import SparseConv3d, kernel_map, kernel_offsets, voxelize
-from lpr_core.preprocess import PreprocessConfig
+from lpr_core.preprocess import PreprocessConfig, turned_about_sensor
 
 GRID = 16  # dense reference grid edge; sparse coordinates span [-8, 8)
 SHARED_PREPROCESSING = PreprocessConfig(min_range_m=1.0, max_range_m=50.0, ground_removal="ransac", ground_distance_m=0.25,
@@ -246,15 +246,20 @@ def test_inconsistent_parameters_are_refused_by_name(params):
         FGFNetParams.from_dict("fgf_net", params)
 
 
-def test_to_tensors_puts_each_scans_fps_order_first(real_data):
+def test_the_network_takes_each_scans_fps_order_first_and_its_turned_copy_keeps_it(real_data):
     from lpr_core.io.readers import read_kitti_bin
 
     model = FGFNet(FGFNetParams(), SHARED_PREPROCESSING)
     scan = read_kitti_bin(real_data / "kitti_odometry/sequences/00/velodyne/000000.bin")
     prepared = model.prepare(scan)
-    points = model.to_tensors([prepared])["points"][0].numpy()
+    points = model.to_tensors(model.views_of([prepared]))["points"][0].numpy()
     np.testing.assert_array_equal(points[:1024], prepared.points[fps_order(prepared.points, 1024)])
     assert sorted(map(tuple, points.tolist())) == sorted(map(tuple, prepared.points.tolist()))  # a permutation
+    model.set_yaw_views(2)  # the turned copy is the ordered scan turned, row for row: one FPS per scan
+    first, turned = model.views_of([prepared])
+    np.testing.assert_array_equal(first.points, points)
+    np.testing.assert_array_equal(turned.points, turned_about_sensor(first, np.pi).points)
+    model.set_yaw_views(1)
     model.use_untrained_weights()
     torch.set_num_threads(2)
     descriptor = model.describe([prepared])

@@ -208,7 +208,7 @@ def test_gcp_net_descriptor_ignores_point_order_and_pooling_is_random_only_in_tr
     np.testing.assert_array_equal(a, b)
     assert np.linalg.norm(a) == pytest.approx(1.0, abs=1e-5)
     net = model.network.train()
-    inputs = model.to_tensors([scan, shuffled])
+    inputs = model.to_tensors(model.views_of([scan, shuffled]))
     torch.manual_seed(0)
     first = model.embed(inputs)
     second = model.embed(inputs)

@@ -212,14 +212,14 @@ def test_all_points_equal_give_a_finite_descriptor():
     assert torch.isfinite(out).all()
 
 
-def test_to_tensors_puts_the_fps_order_first(real_data):
+def test_the_network_takes_the_fps_order_first(real_data):
     from lpr_core.io.readers import read_kitti_bin
 
     config = load_detector_config(model="mpoe_net", overrides={"checkpoint": "none", "distance_threshold": 1.0})
     model = load_model(config, warn=lambda text: None)
     scan = read_kitti_bin(real_data / "kitti_odometry/sequences/00/velodyne/000000.bin")
     prepared = model.prepare(scan)
-    points = model.to_tensors([prepared])["points"][0].numpy()
+    points = model.to_tensors(model.views_of([prepared]))["points"][0].numpy()
     m = model.params.stage_points[0]
     np.testing.assert_array_equal(points[:m], prepared.points[fps_order(prepared.points, m)])
     assert sorted(map(tuple, points)) == sorted(map(tuple, prepared.points))  # a permutation: nothing lost

@@ -1,7 +1,7 @@
 """FGF-Net (Chen, Xia, Song: "FGF-Net: Frequency-Guided Fusion for Hybrid Voxel-Point LiDAR-Based Place
 Recognition"), from the paper; no public code. Built as the paper and HVP-Net/PTC-Net (same authors) describe it:
 
-    points (B, 4096, 3), normalised, in one FPS order (to_tensors: FPS once per scan on the CPU)
+    points (B, 4096, 3), normalised, in one FPS order (network_scan: FPS once per scan on the CPU)
     voxel branch: quantise (step 0.01) -> sparse conv 1->16 (k5) -> 16->32 (k3, s2) -> 32->64 (k3, s2)
     stage s (1024 then 256 points: prefixes of the FPS order), with a kNN graph (K=32, the point itself first):
         F_p = Conv1d(EdgeConv(features of the previous stage, or xyz))      point branch (DGCNN)
@@ -29,7 +29,7 @@ upsampling, head and GeM 5. Neighbourhood tensors are worked a cache-sized chunk
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -267,8 +267,12 @@ class FGFNet(TorchDescriptorModel):
     def descriptor_dim(self) -> int:
         return self.params.descriptor_dim  # type: ignore[attr-defined]
 
+    def network_scan(self, scan: PreparedScan) -> PreparedScan:
+        """The scan with its first stage_points[0] points in FPS order (its stages take prefixes)."""
+        return replace(scan, points=fps_reorder(scan.points, self.params.stage_points[0]))  # type: ignore[attr-defined]
+
     def to_tensors(self, batch: Sequence[PreparedScan]) -> dict[str, torch.Tensor]:
-        """points (B, N, 3): each scan's points with the first stage_points[0] in FPS order (its stages' prefixes)."""
+        """points (B, N, 3) of scans from views_of (network_scan: the first stage_points[0] in FPS order)."""
         if not batch:
             raise ConfigError("fgf_net: an empty batch has no descriptors")
         first = self.params.stage_points[0]  # type: ignore[attr-defined]
@@ -276,8 +280,7 @@ class FGFNet(TorchDescriptorModel):
         if len(sizes) != 1 or min(sizes) < first:
             raise ConfigError(f"fgf_net needs scans of {self.input_points} points each (at least {first}), "
                               f"got sizes {sorted(sizes)}")
-        ordered = np.stack([fps_reorder(s.points, first) for s in batch]).astype(np.float32, copy=False)
-        return {"points": torch.from_numpy(ordered)}
+        return {"points": torch.from_numpy(np.stack([s.points for s in batch]).astype(np.float32, copy=False))}
 
 
 def _l1_energy(band: torch.Tensor) -> torch.Tensor:

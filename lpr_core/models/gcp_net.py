@@ -10,7 +10,7 @@ Each level builds its own kNN graph (neighbours exclude the point itself); each 
 them. The paper-size head (64 clusters x 1024-d into a 256-d FC, 16.8M parameters, 67 MB) is
 config/gcp_net_paper.yaml; the default (16 clusters x 512-d, full FC, 2.5M parameters, < 10 MB) fits a shipped
 checkpoint. Pooling keeps a random subset in training (as the paper) and, in eval mode, a prefix of the order
-to_tensors gives the points, so the descriptor does not depend on the order of the points: an FPS order (default)
+network_scan gives the points, so the descriptor does not depend on the order of the points: an FPS order (default)
 or `hash_order` (a uniform random subset fixed by the exact coordinates: a float-level change of the input, such as
 turning a scan by 180 degrees twice, draws another subset, and the shipped checkpoint's descriptors then move by
 about its calibrated threshold; FPS keeps the same, evenly spread points). `train_pooling: prefix` pools those
@@ -19,8 +19,7 @@ prefixes in training as well, so training sees the subsets inference uses.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -77,7 +76,7 @@ class GCPNetParams(ModelParams):
 
 
 class GCPNetwork(nn.Module):
-    """The GCP-Net network: points (B, N, 3), ordered as GCPNet.to_tensors orders them -> (B, descriptor_dim)."""
+    """The GCP-Net network: points (B, N, 3), ordered as GCPNet.network_scan orders them -> (B, descriptor_dim)."""
 
     def __init__(self, p: GCPNetParams) -> None:
         super().__init__()
@@ -121,9 +120,9 @@ class GCPNet(TorchDescriptorModel):
     def descriptor_dim(self) -> int:
         return self.params.descriptor_dim
 
-    def to_tensors(self, batch: Sequence[PreparedScan]) -> dict[str, torch.Tensor]:
-        """points (B, N, 3) in the order whose prefixes the eval-mode pooling keeps (see pool_order)."""
-        return {"points": torch.from_numpy(np.stack([self.point_order(s.points) for s in batch]).astype(np.float32))}
+    def network_scan(self, scan: PreparedScan) -> PreparedScan:
+        """The scan with its points in the order whose prefixes the eval-mode pooling keeps (see pool_order)."""
+        return replace(scan, points=self.point_order(scan.points))
 
     def point_order(self, points: np.ndarray) -> np.ndarray:
         """The scan's points reordered for the pooling: by coordinate hash, or FPS first (fixed by the point set)."""

@@ -1,6 +1,6 @@
 """MPOE-Net (Tang, Ye, Zhang: Multi-scale Point Octree Encoding Network for point cloud place recognition).
 
-    4096 normalised points, reordered once per scan so that the first m_1 are their FPS order (to_tensors)
+    4096 normalised points, reordered once per scan so that the first m_1 are their FPS order (network_scan)
     4 x [ PointOE: the first m_i points (paper 2048/1024/512/256; CPU default 1024/512/256/128) of the previous
           stage's points; per point the nearest and the farthest neighbour within r_i (0.1/0.1/0.25/0.5) in each of
           the 8 octants (empty octant: itself), among the previous stage's points or the stage's own sample;
@@ -27,11 +27,9 @@ negatives (the 5 hardest of 4000 sampled negatives per query, from cached descri
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -217,8 +215,7 @@ class MPOENet(TorchDescriptorModel):
     def descriptor_dim(self) -> int:
         return self.params.descriptor_dim
 
-    def to_tensors(self, batch: Sequence[PreparedScan]) -> dict[str, torch.Tensor]:
-        """`points` (B, N, 3): each scan reordered so that its first stage_points[0] points are their FPS order
-        (one FPS per scan; every stage takes a prefix)."""
-        m = self.params.stage_points[0]
-        return {"points": torch.from_numpy(np.stack([fps_reorder(s.points, m) for s in batch]).astype(np.float32))}
+    def network_scan(self, scan: PreparedScan) -> PreparedScan:
+        """The scan reordered so that its first stage_points[0] points are their FPS order (one FPS per scan, its
+        turned copies keep it; every stage takes a prefix)."""
+        return replace(scan, points=fps_reorder(scan.points, self.params.stage_points[0]))

@@ -1,6 +1,7 @@
 """What the learned models share: batched torch inference on CPU or CUDA, one batching path, and checkpoints.
 
-`to_tensors(batch)` turns prepared scans into the network's keyword inputs; training and inference both call it,
+`views_of(batch)` gives the scans the network takes (each scan as `network_scan` makes it, then its turned copies),
+`to_tensors(scans)` their keyword inputs; training and inference both go through `embed_views`, which calls both,
 so their inputs cannot drift. `embed(inputs)` runs the network.
 
 A checkpoint is a state dict (`torch.load(..., weights_only=True)`: nothing is unpickled) plus a JSON sidecar
@@ -123,8 +124,14 @@ class TorchDescriptorModel(DescriptorModel):
             raise ConfigError(f"model {cls.name} takes {'normalised' if cls.normalized_input else 'metric'} points: "
                               f"set preprocessing.normalize: {str(cls.normalized_input).lower()}")
 
+    def network_scan(self, scan: PreparedScan) -> PreparedScan:
+        """The scan as the network takes it, before any turn (views_of turns this): the scan itself here; a model
+        whose network reads its points in an order of its own gives them that order (a turn about the vertical
+        axis keeps distances, so the turned copies keep it and it is computed once per scan)."""
+        return scan
+
     def to_tensors(self, batch: Sequence[PreparedScan]) -> dict[str, torch.Tensor]:
-        """Network inputs of a batch (CPU tensors); the default is `points`: B x N x 3 (scans of equal size)."""
+        """Network inputs of scans from views_of (CPU tensors); the default is `points`: B x N x 3 (equal sizes)."""
         return {"points": torch.from_numpy(np.stack([s.points for s in batch]).astype(np.float32))}
 
     def embed(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -159,21 +166,22 @@ class TorchDescriptorModel(DescriptorModel):
         return self.yaw_views
 
     def views_of(self, batch: Sequence[PreparedScan]) -> list[PreparedScan]:
-        """What the network takes for the descriptors of `batch`: with yaw_views V, each scan turned by k * 360 / V
-        degrees about the sensor, view by view (V x B scans); the batch itself when V is 1."""
+        """What the network takes for the descriptors of `batch` (each scan through network_scan): with yaw_views V,
+        each scan turned by k * 360 / V degrees about the sensor, view by view (V x B scans); B scans when V is 1."""
         if self.yaw_views == AUTO_VIEWS and batch:
             self.settle_yaw_views(batch[0].sensor_points())
         views = self.yaw_views
+        scans = [self.network_scan(s) for s in batch]
         if views <= 1:
-            return list(batch)
-        return [turned_about_sensor(p, 2 * np.pi * k / views) for k in range(views) for p in batch]
+            return scans
+        return [turned_about_sensor(p, 2 * np.pi * k / views) if k else p for k in range(views) for p in scans]
 
     def embed_views(self, batch: Sequence[PreparedScan]) -> torch.Tensor:
         """B x descriptor_dim descriptors of prepared scans: the network's, or its yaw_views sum (class docstring)."""
         if self.yaw_views == AUTO_VIEWS and batch:
             self.settle_yaw_views(batch[0].sensor_points())
         if self.yaw_views <= 1:
-            return self.embed(self.to_tensors(batch))
+            return self.embed(self.to_tensors(self.views_of(batch)))
         out = self.embed(self.to_tensors(self.views_of(batch))).reshape(self.yaw_views, len(batch), -1)
         total = out.sum(dim=0)
         mean_norm = out.norm(dim=2).mean(dim=0, keepdim=True).T
