@@ -63,3 +63,5 @@
       vlad_dims: [32, 32, 32, 32]             # [C] each scale's NetVLAD output (full FC 16*64 -> 32)
       fc_rank: 0                              # [C] 0: full NetVLAD FCs; r > 0: low-rank FCs through r
       descriptor_dim: 256                     # [P]
+      head_bn_eps: 1.0e-5                     # [C] eps of the BatchNorm after the FC (1e-12: it standardises
+                                              # the FC outputs, whose variance starts near 5e-11)

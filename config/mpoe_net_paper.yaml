@@ -59,3 +59,5 @@
       vlad_dims: [256, 256, 256, 256]         # [C] each scale's NetVLAD output
       fc_rank: 0                              # [C] full NetVLAD FCs
       descriptor_dim: 256                     # [P]
+      head_bn_eps: 1.0e-5                     # [C] eps of the BatchNorm after the FC (1e-12: it standardises
+                                              # the FC outputs, whose variance starts near 5e-11)

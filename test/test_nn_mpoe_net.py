@@ -228,6 +228,33 @@ def test_the_network_takes_the_fps_order_first(real_data):
     assert abs(float(np.linalg.norm(out)) - 1.0) < 1e-5
 
 
+@pytest.mark.parametrize("eps", [1e-5, 1e-12])
+def test_head_batchnorm_standardises_the_fc_outputs_of_real_scans_only_with_a_small_eps(real_data, eps):
+    """Untrained, the FC outputs of eight real scans vary far less than torch's default eps (1e-5): the BatchNorm
+    after the FC, on batch statistics as `training_batchnorm: [bn]` trains it, then leaves them tiny; with
+    head_bn_eps 1e-12 it gives them unit variance."""
+    from lpr_core.io.readers import read_kitti_bin
+
+    config = load_detector_config(model="mpoe_net", overrides={"checkpoint": "none", "distance_threshold": 1.0,
+                                                               "mpoe_net.head_bn_eps": eps})
+    model = load_model(config, warn=lambda text: None)
+    assert model.network.bn.eps == eps
+    scans = sorted((real_data / "kitti_odometry/sequences").glob("*/velodyne/*.bin"))[:8]
+    prepared = [model.prepare(read_kitti_bin(f)) for f in scans]
+    net = model.network.eval()
+    net.bn.train()  # the backbone's BatchNorms frozen, the head's on batch statistics
+    out = []
+    hook = net.bn.register_forward_hook(lambda module, inputs, output: out.append(output.detach()))
+    with torch.no_grad():
+        model.embed(model.to_tensors(model.views_of(prepared)))
+    hook.remove()
+    net.eval()
+    spread = float(out[0].var(dim=0, unbiased=False).median())
+    assert (spread < 1e-3) if eps == 1e-5 else (spread > 0.9)  # var / (var + eps): 4e-6 and 0.98 here
+    with pytest.raises(ConfigError, match="head_bn_eps"):
+        replace(SMALL, head_bn_eps=0.0)
+
+
 def test_params_refuse_inconsistent_stages():
     with pytest.raises(ConfigError, match="radii needs one value per stage"):
         replace(SMALL, radii=(0.1, 0.2))

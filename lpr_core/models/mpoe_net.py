@@ -69,6 +69,10 @@ class MPOENetParams(ModelParams):
     vlad_dims: tuple[int, ...] = (32, 32, 32, 32)  # [C] output of each scale's NetVLAD (before the concat)
     fc_rank: int = 0  # [C] rank of each NetVLAD's factorised FC (0: full clusters*C x vlad_dim)
     descriptor_dim: int = 256  # [P]
+    head_bn_eps: float = 1e-5  # [C] eps of the BatchNorm after the FC (torch's default). Untrained, with frozen
+    # backbone statistics, the FC's outputs vary with variance ~5e-11 from scan to scan (16 KITTI scans; 2e-9 for
+    # the shipped weights), far below 1e-5: that BatchNorm does not standardise them, so a shrinking variance shrinks
+    # every distance; 1e-12 standardises them
 
     def __post_init__(self) -> None:
         stages = len(self.stage_points)
@@ -81,6 +85,8 @@ class MPOENetParams(ModelParams):
         if any(b < 1 or b > a for a, b in itertools.pairwise(sizes)):
             raise ConfigError(f"mpoe_net.stage_points must be positive and non-increasing from input_points "
                               f"({self.input_points}), got {self.stage_points}")
+        if not self.head_bn_eps > 0:
+            raise ConfigError(f"mpoe_net.head_bn_eps must be > 0, got {self.head_bn_eps}")
         if self.search_ref not in ("previous", "sampled"):
             raise ConfigError(f"mpoe_net.search_ref must be previous or sampled, not {self.search_ref!r}")
         if any(r <= 0 for r in self.radii):
@@ -174,7 +180,7 @@ class MPOENetwork(nn.Module):
         self.vlads = nn.ModuleList(
             NetVLAD(c, k, d, gating=False, fc_rank=rank) for c, k, d in zip(p.fp_widths, p.clusters, p.vlad_dims, strict=True))
         self.fc = nn.Linear(sum(p.vlad_dims), p.descriptor_dim, bias=False)
-        self.bn = nn.BatchNorm1d(p.descriptor_dim)
+        self.bn = nn.BatchNorm1d(p.descriptor_dim, eps=p.head_bn_eps)
         self.gating = ContextGating(p.descriptor_dim)
 
     def encode(self, points: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
