@@ -235,6 +235,27 @@ def test_the_prepared_cache_keeps_drives_of_one_name_with_other_options_apart(tm
     assert not np.allclose(cache.get(one, 0).points[:10], cache.get(two, 0).points[:10])
 
 
+def test_the_cache_filled_by_two_processes_holds_what_one_process_prepares(tmp_path: Path) -> None:
+    from lpr_core.config import load_detector_config
+    from lpr_core.datasets.cache import PreparedCache
+    from lpr_core.models import load_model
+
+    model = load_model(load_detector_config(None, "scan_context"), warn=lambda text: None)
+    drives = [open_dataset(spec, options={"sim": {"scans": 3, "camera": False}})[0] for spec in ("sim:3:vlp16", "sim:4:hdl64")]
+    one, two = PreparedCache(tmp_path / "one", model), PreparedCache(tmp_path / "two", model)
+    two.get(drives[1], 0)  # one scan already cached: not prepared again
+    told: list[int] = []
+    assert one.fill(drives, workers=1) == 6
+    assert two.fill(drives, workers=2, done=told.append) == 5
+    assert sum(told) == 6 and told[0] == 1  # the cached scan first, then each one prepared
+    files = sorted(f.relative_to(tmp_path / "one") for f in (tmp_path / "one").rglob("*.npz"))
+    assert len(files) == 6 and files == sorted(f.relative_to(tmp_path / "two") for f in (tmp_path / "two").rglob("*.npz"))
+    for d in drives:
+        for i in range(3):
+            assert np.array_equal(one.get(d, i).points, two.get(d, i).points)
+    assert two.fill(drives, workers=2) == 0
+
+
 _PREPARE_ONE = """
 import sys
 import lpr_core

@@ -3,6 +3,7 @@ sampling (or the simulator's ray casting) for every scan.
 
     cache = PreparedCache(root, model)          # root/<preprocessing digest>/<code>/<sequence>/<index>.npz
     prepared = cache.get(sequence, i)           # model.prepare(sequence.scan(i)), computed once
+    cache.fill(sequences, workers=2)            # every scan of them prepared beforehand, in two processes
 
 <code> is a hash of the source that makes the sample (the sequence's reader or the simulator, the model's prepare and
 every lpr_core module they import): samples written by another version of that code are never read, so an upgrade
@@ -17,9 +18,11 @@ import ast
 import functools
 import hashlib
 import importlib.util
+import multiprocessing
 import os
 import re
 import zipfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,6 +190,42 @@ class PreparedCache:
         prepared = self.model.prepare(sequence.scan(index))
         _save(path, prepared)
         return prepared
+
+    def fill(self, sequences: Sequence[PlaceSequence], workers: int = 1,
+             done: Callable[[int], object] | None = None) -> int:
+        """Prepare every scan of `sequences` that is not cached yet, in `workers` processes (forked, so the model and
+        the sequences are shared, not pickled; in this process where fork is missing or workers is 1). Each scan is
+        made from its seed, stamp and index alone, so the files are the same at any worker count. `done(n)` is told of
+        every n scans finished (cached ones first); returns how many were prepared."""
+        global _FILLING
+        items = [(s, i) for s, seq in enumerate(sequences) for i in range(len(seq))]
+        todo = [(s, i) for s, i in items if not self.path(sequences[s], i).is_file()]
+        if done is not None and len(items) > len(todo):
+            done(len(items) - len(todo))
+        if workers > 1 and len(todo) > 1 and "fork" in multiprocessing.get_all_start_methods():
+            _FILLING = (self, list(sequences))
+            try:
+                with multiprocessing.get_context("fork").Pool(min(workers, len(todo))) as pool:
+                    for _ in pool.imap_unordered(_fill_one, todo, chunksize=4):
+                        if done is not None:
+                            done(1)
+            finally:
+                _FILLING = None
+        else:
+            for s, i in todo:
+                self.get(sequences[s], i)
+                if done is not None:
+                    done(1)
+        return len(todo)
+
+
+_FILLING: tuple[PreparedCache, list[PlaceSequence]] | None = None  # what PreparedCache.fill's forked workers prepare
+
+
+def _fill_one(item: tuple[int, int]) -> None:
+    assert _FILLING is not None
+    cache, sequences = _FILLING
+    cache.get(sequences[item[0]], item[1])
 
 
 def _save(path: Path, p: PreparedScan) -> None:

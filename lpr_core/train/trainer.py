@@ -126,7 +126,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     val_seqs = open_datasets(list(config.validation), options=config.source_options(validation=True))
     index = PlaceIndex(train_seqs, config.positive_m, config.negative_m, config.max_positive_gap_s, config.min_positive_gap_s)
     cache = PreparedCache(cache_root or default_cache_root(), model)
-    _prepare_all(cache, train_seqs + val_seqs, progress)
+    _prepare_all(cache, train_seqs + val_seqs, progress, config.num_threads)
 
     optimiser = torch.optim.AdamW(model.network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     state_path = out / "state.pt"
@@ -272,15 +272,17 @@ def _rss_mib() -> float:
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress: bool) -> None:
-    """Fill the cache once (the simulator renders, the preprocessing runs) before the first epoch."""
+def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress: bool, workers: int) -> None:
+    """Fill the cache once (the simulator renders, the preprocessing runs) before the first epoch, in `workers`
+    processes (the run's --threads: the cores it was given)."""
     total = sum(len(s) for s in sequences)
+    started = time.monotonic()
     with tqdm(total=total, desc="preparing samples", file=sys.stderr, disable=not progress, dynamic_ncols=True,
               unit="scan") as bar:
-        for seq in sequences:
-            for i in range(len(seq)):
-                cache.get(seq, i)
-                bar.update(1)
+        prepared = cache.fill(sequences, workers, bar.update)
+    if not progress:
+        print(f"prepared {prepared} of {total} samples ({total - prepared} cached) in {time.monotonic() - started:.0f} s, "
+              f"{workers} process{'es' if workers > 1 else ''}", file=sys.stderr, flush=True)
 
 
 def embed_for_training(model: TorchDescriptorModel, prepared: Sequence[PreparedScan], views: int) -> torch.Tensor:
