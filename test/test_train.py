@@ -141,6 +141,39 @@ def test_frozen_batchnorm_keeps_its_statistics_except_in_the_layers_named_to_tra
     assert not (tmp_path / "bad" / "log.csv").exists()  # refused before preparing data and validating anything
 
 
+def test_batchnorm_statistics_estimated_before_validation_are_those_of_the_trained_network(
+        tiny_config: Path, tmp_path: Path) -> None:
+    """MPOE-Net's FC outputs vary by ~1e-10: the running variance of the BatchNorm after them, trained on batch
+    statistics, starts at 1 and keeps 0.9^steps of it, so eval mode squashes the descriptors; estimated on training
+    batches before validation (batchnorm_estimate_batches), it is the variance the layer sees."""
+    import torch
+
+    from lpr_core.datasets.base import open_dataset
+    from lpr_core.train.trainer import embed_for_training
+
+    named = {**TINY, "model": "mpoe_net", "lr": 0.0, "freeze_batchnorm": True, "training_batchnorm": ["bn"], "epochs": 1}
+    variances = {}
+    for batches in (0, 3):
+        tiny_config.write_text(yaml.safe_dump({**named, "batchnorm_estimate_batches": batches}))
+        out = tmp_path / f"run{batches}"
+        assert main(["train", "--model", "mpoe_net", "--config", str(tiny_config), "--out", str(out), "--no-progress",
+                     "--threads", "1"]) == 0
+        variances[batches] = torch.load(out / "mpoe_net.pt")["bn.running_var"]
+    model = load_model(load_detector_config(None, "mpoe_net", {"checkpoint": "none", "distance_threshold": 1.0}),
+                       warn=lambda t: None)
+    drive = open_dataset("sim:5:vlp16", options={"sim": TINY["sim"]})[0]
+    seen: list[torch.Tensor] = []
+    model.network.bn.register_forward_hook(lambda module, inputs, output: seen.append(inputs[0].detach()))
+    model.network.eval()
+    with torch.no_grad():
+        embed_for_training(model, [model.prepare(drive.scan(i)) for i in range(0, 24, 3)], 1)
+    actual = seen[0].var(dim=0)
+    assert float(actual.mean()) < 1e-6  # the collapse the option is for
+    assert torch.allclose(variances[0], torch.full_like(variances[0], 0.9 ** 2), rtol=1e-3)  # two steps from 1
+    ratio = float((variances[3] / actual).median())
+    assert 0.1 < ratio < 10, ratio  # estimated on other (augmented) scans of the drive: the same order
+
+
 def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nodes_views_and_logs_each_step(
         tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from lpr_core.detector import distance_threshold

@@ -51,6 +51,10 @@ class TrainConfig:
     # whose batch statistics drown the place signal at batch 16 (MPOE-Net: positives as far apart as negatives)
     training_batchnorm: tuple[str, ...] = ()  # with freeze_batchnorm: BatchNorm modules (network.named_modules()
     # names) that still train on batch statistics (MPOE-Net: "bn", after the FC, centres its collapsed descriptors)
+    batchnorm_estimate_batches: int = 0  # > 0: before each validation, the BatchNorm layers that train on batch
+    # statistics get statistics estimated afresh on this many training batches (precise BN); 0: their running averages
+    # (momentum 0.1 from the initial variance 1: a layer whose inputs vary by 1e-10, as MPOE-Net's FC outputs do, keeps
+    # 0.9^steps of that 1 for hundreds of steps, so eval mode squashes what training spread)
     loss: LossConfig = field(default_factory=LossConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     sim: dict[str, Any] = field(default_factory=dict)  # options of sim: specs (scans, camera, randomize, spacing)

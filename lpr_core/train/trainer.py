@@ -192,6 +192,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         scheduler.step()
         epoch += 1
         validation_started = time.monotonic()
+        _estimate_batchnorm(model, cache, index, config, np.random.default_rng([config.seed, epoch, 1]))
         figures = validate(model, cache, val_seqs, config)
         elapsed = elapsed_before + time.monotonic() - started
         validation_s = time.monotonic() - validation_started
@@ -355,6 +356,32 @@ def _train_mode(model: TorchDescriptorModel, config: TrainConfig) -> None:
         for name, module in _batchnorm_layers(model, config).items():
             if name not in config.training_batchnorm:
                 module.eval()
+
+
+def _estimate_batchnorm(model: TorchDescriptorModel, cache: PreparedCache, index: PlaceIndex, config: TrainConfig,
+                        rng: np.random.Generator) -> None:
+    """With config.batchnorm_estimate_batches, the statistics of the BatchNorm layers that train on batch statistics
+    (all of them, or with freeze_batchnorm those training_batchnorm names) replaced by their average over that many
+    augmented training batches under the current weights (precise BN), so that validation and the saved checkpoint
+    run the network that was trained."""
+    norms = _batchnorm_layers(model, config)
+    layers = [m for name, m in norms.items() if not config.freeze_batchnorm or name in config.training_batchnorm]
+    if config.batchnorm_estimate_batches <= 0 or not layers:
+        return
+    momenta = [m.momentum for m in layers]
+    model.network.eval()
+    for m in layers:
+        m.reset_running_stats()
+        m.momentum = None  # a cumulative average over the batches below
+        m.train()
+    batches = index.batches(config.batch_size, rng, config.pairs_per_anchor, config.one_sequence_batches)
+    with torch.no_grad():
+        for batch in batches[: config.batchnorm_estimate_batches]:
+            embed_for_training(model, [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
+                                       for s in (index.samples[i] for i in batch)], config.train_yaw_views)
+    for m, momentum in zip(layers, momenta, strict=True):
+        m.momentum = momentum
+    model.network.eval()
 
 
 def _finite_mean(values: list[float]) -> float:
