@@ -42,3 +42,5 @@ freeze_batchnorm: true            # [C] untrained, in training mode, its batch s
                                   # Tried: that, on gcp_net.yaml's 36 drives and two validation worlds, 50-step epochs:
                                   # untrained 0.640 / 0.631; best 0.677 / 0.569 (lr 5e-4), 0.665 / 0.568 (lr 1e-4), the
                                   # distances shrinking (doc/training_history.md). Not shipped
+                                  # Tried: that with head_bn_eps 1e-12 and batchnorm_estimate_batches: 16 (its running
+                                  # variance had kept 0.9^steps of 1): 0.592 / 0.538, 0.568 / 0.498. Not shipped
