@@ -166,8 +166,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         epoch_started = time.monotonic()
         step_log = _StepLog(out / "steps.csv")
         for batch in bar:
-            prepared = [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
-                        for s in (index.samples[i] for i in batch)]
+            prepared = _batch_inputs(cache, index, batch, config, rng)
             positive, negative = (torch.from_numpy(m).to(model.torch_device) for m in index.pair_masks(batch))
             loss, info = _step(model, optimiser, prepared, positive, negative, config)
             losses.append(loss)
@@ -286,6 +285,13 @@ def _prepare_all(cache: PreparedCache, sequences: list[PlaceSequence], progress:
               f"{workers} process{'es' if workers > 1 else ''}", file=sys.stderr, flush=True)
 
 
+def _batch_inputs(cache: PreparedCache, index: PlaceIndex, batch: Sequence[int], config: TrainConfig,
+                  rng: np.random.Generator) -> list[PreparedScan]:
+    """The batch's prepared samples, augmented as training takes them."""
+    return [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
+            for s in (index.samples[i] for i in batch)]
+
+
 def embed_for_training(model: TorchDescriptorModel, prepared: Sequence[PreparedScan], views: int) -> torch.Tensor:
     """B x D training embeddings (with grad), as the node describes with yaw_views `views` (1: the network's own)."""
     with model.trying_yaw_views(views):
@@ -352,10 +358,17 @@ def _train_mode(model: TorchDescriptorModel, config: TrainConfig) -> None:
     """The network in training mode; with freeze_batchnorm, its BatchNorm layers stay in eval mode, except those
     config.training_batchnorm names."""
     model.network.train()
-    if config.freeze_batchnorm:
-        for name, module in _batchnorm_layers(model, config).items():
-            if name not in config.training_batchnorm:
-                module.eval()
+    trained = _batch_statistics_layers(model, config)
+    for module in _batchnorm_layers(model, config).values():
+        if module not in trained:
+            module.eval()
+
+
+def _batch_statistics_layers(model: TorchDescriptorModel, config: TrainConfig) -> list[torch.nn.Module]:
+    """The BatchNorm layers that train on batch statistics: all, or with freeze_batchnorm those training_batchnorm
+    names."""
+    return [m for name, m in _batchnorm_layers(model, config).items()
+            if not config.freeze_batchnorm or name in config.training_batchnorm]
 
 
 def _estimate_batchnorm(model: TorchDescriptorModel, cache: PreparedCache, index: PlaceIndex, config: TrainConfig,
@@ -364,8 +377,7 @@ def _estimate_batchnorm(model: TorchDescriptorModel, cache: PreparedCache, index
     (all of them, or with freeze_batchnorm those training_batchnorm names) replaced by their average over that many
     augmented training batches under the current weights (precise BN), so that validation and the saved checkpoint
     run the network that was trained."""
-    norms = _batchnorm_layers(model, config)
-    layers = [m for name, m in norms.items() if not config.freeze_batchnorm or name in config.training_batchnorm]
+    layers = _batch_statistics_layers(model, config)
     if config.batchnorm_estimate_batches <= 0 or not layers:
         return
     momenta = [m.momentum for m in layers]
@@ -377,8 +389,7 @@ def _estimate_batchnorm(model: TorchDescriptorModel, cache: PreparedCache, index
     batches = index.batches(config.batch_size, rng, config.pairs_per_anchor, config.one_sequence_batches)
     with torch.no_grad():
         for batch in batches[: config.batchnorm_estimate_batches]:
-            embed_for_training(model, [augment(cache.get(index.sequences[s.sequence], s.index), config.augment, rng)
-                                       for s in (index.samples[i] for i in batch)], config.train_yaw_views)
+            embed_for_training(model, _batch_inputs(cache, index, batch, config, rng), config.train_yaw_views)
     for m, momentum in zip(layers, momenta, strict=True):
         m.momentum = momentum
     model.network.eval()
