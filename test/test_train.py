@@ -172,6 +172,57 @@ def test_batchnorm_statistics_estimated_before_validation_are_those_of_the_train
     assert 0.1 < ratio < 10, ratio  # estimated on other (augmented) scans of the drive: the same order
 
 
+def test_init_fine_tunes_from_a_checkpoint_validated_first_and_refuses_one_of_another_model(
+        tiny_config: Path, tmp_path: Path, cache_dir: Path, capsys: pytest.CaptureFixture) -> None:
+    """--init: training starts from a checkpoint's weights (fine-tuning) instead of untrained ones; epoch 0 of the
+    log validates that checkpoint and the sidecar names it; a checkpoint of another model is refused by name before
+    any data is prepared."""
+    import torch
+
+    from lpr_core.datasets.base import open_datasets
+    from lpr_core.datasets.cache import PreparedCache
+    from lpr_core.models.torch_model import file_digest
+    from lpr_core.resources import shipped_checkpoint
+    from lpr_core.train.config import load_train_config
+    from lpr_core.train.trainer import build_model, validate
+
+    named = {**TINY, "epochs": 1, "lr": 0.0, "freeze_batchnorm": True}  # nothing may move the weights
+    tiny_config.write_text(yaml.safe_dump(named))
+    config = load_train_config("gcp_net", tiny_config)
+    start = build_model(config)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for p in start.network.parameters():
+            p.add_(0.05 * torch.randn_like(p))  # other weights than the untrained ones
+    init = tmp_path / "start.pt"
+    start.save_checkpoint(init)
+    out = tmp_path / "run"
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--init", str(init), "--out", str(out),
+                 "--no-progress", "--threads", "1"]) == 0
+    assert f"initial ({init})" in capsys.readouterr().err
+    trained, started = torch.load(out / "gcp_net.pt"), torch.load(init)
+    untrained = build_model(config).network.state_dict()
+    assert all(torch.equal(trained[k], started[k]) for k in started)  # lr 0 from the checkpoint: its weights
+    assert not all(torch.equal(trained[k], untrained[k]) for k in untrained)
+    sidecar = json.loads((out / "gcp_net.pt.json").read_text())
+    assert sidecar["training"]["init_checkpoint"] == {"path": str(init), "sha256": file_digest(init)}
+    initial = build_model(config, init=str(init))
+    val_seqs = open_datasets(list(config.validation), options=config.source_options(validation=True))
+    figures = validate(initial, PreparedCache(cache_dir, initial), val_seqs, config)
+    first = _log(out)[0]
+    assert float(first["val_recall_at_1"]) == pytest.approx(figures["val_recall_at_1"])
+    assert float(first["val_f1_max"]) == pytest.approx(figures["val_f1_max"])
+    assert sidecar["untrained_metrics"]["val_f1_max"] == pytest.approx(figures["val_f1_max"])  # epoch 0: the start
+
+    other = shipped_checkpoint("fgf_net")
+    if other is None:
+        pytest.skip("no shipped fgf_net checkpoint to refuse")
+    assert main(["train", "--model", "gcp_net", "--config", str(tiny_config), "--init", str(other),
+                 "--out", str(tmp_path / "bad"), "--no-progress", "--threads", "1"]) == 2
+    assert f"checkpoint {other} was trained for model" in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "log.csv").exists()
+
+
 def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nodes_views_and_logs_each_step(
         tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from lpr_core.detector import distance_threshold

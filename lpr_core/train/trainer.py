@@ -39,7 +39,7 @@ from lpr_core.errors import ConfigError
 from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import DescriptorModel, load_model
-from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel
+from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel, file_digest
 from lpr_core.preprocess import PreparedScan
 from lpr_core.train.augment import augment
 from lpr_core.train.config import TrainConfig
@@ -61,11 +61,14 @@ class TrainResult:
     calibrated: dict[int, dict[str, float]] = field(default_factory=dict)  # the node's yaw_views, when validated at others
 
 
-def build_model(config: TrainConfig, params_file: str | None = None) -> TorchDescriptorModel:
-    """The untrained network exactly as the node builds it (config/<model>.yaml, or a params file), with the
-    yaw_views it validates at (config.validation_yaw_views, or the node's)."""
+def build_model(config: TrainConfig, params_file: str | None = None, init: str | None = None) -> TorchDescriptorModel:
+    """The network exactly as the node builds it (config/<model>.yaml, or a params file), with the yaw_views it
+    validates at (config.validation_yaw_views, or the node's): untrained, or with the weights of the checkpoint
+    `init` (fine-tuning), which the node's checks refuse by name when it is of another model, other parameters or
+    another preprocessing."""
     views = {"yaw_views": config.validation_yaw_views} if config.validation_yaw_views else {}
-    detector = load_detector_config(params_file, config.model, {"checkpoint": "none", "distance_threshold": 1.0, **views})
+    detector = load_detector_config(params_file, config.model,
+                                    {"checkpoint": init or "none", "distance_threshold": 1.0, **views})
     model = load_model(detector, warn=lambda text: None)
     if not isinstance(model, TorchDescriptorModel):
         raise ValueError(f"model {config.model} is training-free")
@@ -108,14 +111,18 @@ def validate(model: TorchDescriptorModel, cache: PreparedCache, sequences: list[
 
 
 def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None = None, device: str = "cpu",
-          command: str = "", progress: bool = True, cache_root: Path | None = None) -> TrainResult:
-    """Train (or resume) config.model into out_dir; returns where the checkpoint is and what it reached."""
+          command: str = "", progress: bool = True, cache_root: Path | None = None, init: str | None = None
+          ) -> TrainResult:
+    """Train (or resume) config.model into out_dir, from untrained weights or from the checkpoint `init`
+    (fine-tuning: epoch 0 of the log then validates that checkpoint); returns where the checkpoint is and what it
+    reached."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(config.num_threads)
     started = time.monotonic()
     source = commit()  # the code this run started from: later commits while it trains are not what it ran
-    model = build_model(config, params_file)
+    model = build_model(config, params_file, init)
+    initial = {"path": str(init), "sha256": file_digest(init)} if init else None
     _batchnorm_layers(model, config)  # a misspelt training_batchnorm name fails now, not after preparing the data
     if device != "cpu":
         from lpr_core.models.torch_model import torch_device
@@ -142,8 +149,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     if not state_path.is_file() and not _logged_epochs(out):
         untrained = validate(model, cache, val_seqs, config)
         _append_log(out / "log.csv", {"epoch": 0, "step": 0, "seconds": 0.0, **untrained})
-        print(f"untrained: validation recall@1 {untrained['val_recall_at_1']:.3f}, F1max {untrained['val_f1_max']:.3f}",
-              file=sys.stderr)
+        print(f"{'initial (' + str(init) + ')' if init else 'untrained'}: validation recall@1 "
+              f"{untrained['val_recall_at_1']:.3f}, F1max {untrained['val_f1_max']:.3f}", file=sys.stderr)
     started = time.monotonic()  # the time budget is training and each epoch's validation: preparing samples and
                                 # validating the untrained network before them are not in it
     best_epoch, validation = _best_validation(out)
@@ -202,7 +209,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
         if best_epoch == 0 or _score(figures) > _score(validation):
             best_epoch, validation = epoch, figures
             _save_checkpoint(model, out, config, command, source, epoch, step, elapsed, validation,
-                             _untrained_validation(out))
+                             _untrained_validation(out), initial)
         with atomic_write(state_path) as f:
             torch.save({"network": model.network.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch, "step": step,
                         "elapsed_s": elapsed}, f)
@@ -211,6 +218,11 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
               f"F1max {figures['val_f1_max']:.3f} (best: epoch {best_epoch}; {validation_started - epoch_started:.0f} s "
               f"training, {validation_s:.0f} s validation)", file=sys.stderr)
     wall_s = elapsed_before + time.monotonic() - started
+    start_figures = _untrained_validation(out)
+    if init and best_epoch and start_figures and _score(validation) <= _score(start_figures):
+        print(f"no epoch validated above the initial checkpoint {init} (recall@1 + F1max "
+              f"{_score(start_figures):.3f}; the kept epoch {best_epoch}: {_score(validation):.3f}): keep using it",
+              file=sys.stderr)
     calibrated = _calibrate_for_node(config, out, params_file, command, cache_root) if best_epoch else {}
     return TrainResult(out / f"{config.model}.pt", epoch, step, wall_s, validation, best_epoch, calibrated)
 
@@ -325,13 +337,16 @@ def _step(model: TorchDescriptorModel, optimiser: torch.optim.Optimizer, prepare
 
 
 def _save_checkpoint(model: TorchDescriptorModel, out: Path, config: TrainConfig, command: str, source_commit: str,
-                     epoch: int, step: int, elapsed_s: float, validation: dict[str, float], untrained: dict[str, float]
-                     ) -> None:
+                     epoch: int, step: int, elapsed_s: float, validation: dict[str, float], untrained: dict[str, float],
+                     initial: dict[str, str] | None = None) -> None:
+    """The checkpoint and its sidecar; `untrained` holds epoch 0's figures: the untrained network's, or with
+    `initial` (the path and sha256 of the checkpoint a fine-tuning started from) that checkpoint's."""
     info: dict[str, Any] = {
         "training": {"command": command, "commit": source_commit, "data": list(config.data),
                      "validation_data": list(config.validation), "epochs": epoch, "steps": step, "seed": config.seed,
                      "wall_time_s": round(elapsed_s, 1),
-                     "config": _jsonable(asdict(config))},
+                     "config": _jsonable(asdict(config)),
+                     **({"init_checkpoint": initial} if initial else {})},
         "metrics": validation,
         "untrained_metrics": untrained,
     }

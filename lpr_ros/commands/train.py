@@ -1,7 +1,10 @@
-"""`lpr train --model NAME [--data SPEC...] [--poses gt|kiss-icp] [--config FILE] [--epochs N] [--device cpu|cuda] --out DIR`.
+"""`lpr train --model NAME [--data SPEC...] [--poses gt|kiss-icp] [--config FILE] [--init CHECKPOINT] [--epochs N]
+[--device cpu|cuda] --out DIR`.
 
 Trains a learned model with the settings of config/train/<model>.yaml (or --config), on the data specs given
-(default: the config's simulated drives), validating every epoch on held-out data. Resumable: run the same
+(default: the config's simulated drives), validating every epoch on held-out data; from untrained weights, or with
+--init from a checkpoint's (fine-tuning, e.g. the shipped one on your own data: `--init checkpoints/fgf_net.pt`;
+epoch 0 of the log then validates that checkpoint). Resumable: run the same
 command again after a stop and it continues from DIR/state.pt. Writes DIR/<model>.pt (+ .json sidecar with the
 command, commit, data, steps, seed, wall time, validation figures and the calibrated distance_threshold),
 DIR/log.csv (an epoch a row), DIR/steps.csv (a step a row: wall and CPU seconds, loss, memory) and DIR/curves.png.
@@ -22,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poses", default="gt", choices=("gt", "kiss-icp"), help="where a bag's poses come from")
     parser.add_argument("--config", help="training config (default: config/train/<model>.yaml)")
     parser.add_argument("--params", help="the node's params file for the model (default: config/<model>.yaml)")
+    parser.add_argument("--init", metavar="CHECKPOINT", help="start from this checkpoint's weights (fine-tuning; it must "
+                        "be of this model, its parameters and preprocessing) instead of untrained ones")
     parser.add_argument("--epochs", type=int, help="epochs (default: the config's)")
     parser.add_argument("--time-budget-min", type=float, help="stop after this many minutes (default: the config's)")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: the config's)")
@@ -55,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         set_default_poses(args.poses)
     command = "lpr " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:]))
     result = train(config, args.out, params_file=args.params, device=args.device, command=command,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, init=args.init)
     figures = ", ".join(f"{k} {v:.3f}" for k, v in result.validation.items())
     print(f"trained {args.model}: {result.epochs_done} epochs, {result.steps} steps in {result.wall_s / 60:.1f} min; "
           f"checkpoint {result.checkpoint} (epoch {result.best_epoch}, the best validated: {figures or 'none'})")
