@@ -223,6 +223,34 @@ def test_init_fine_tunes_from_a_checkpoint_validated_first_and_refuses_one_of_an
     assert not (tmp_path / "bad" / "log.csv").exists()
 
 
+def test_validation_scores_loops_at_its_own_radii_when_set(tiny_config: Path, cache_dir: Path) -> None:
+    """validation_tp_m / validation_fp_m: validation scores top-1 loop closure at those distances (lpr eval's
+    3 m / 20 m, say), not at the mining's positive_m / negative_m, exactly as loop_closure_pr does there."""
+    from lpr_core.datasets.base import open_datasets
+    from lpr_core.datasets.cache import PreparedCache
+    from lpr_core.errors import ConfigError
+    from lpr_core.eval.metrics import loop_closure_pr
+    from lpr_core.train.config import load_train_config
+    from lpr_core.train.trainer import build_model, describe_sequence, validate
+
+    mined = load_train_config("gcp_net", tiny_config)  # positive_m 4, negative_m 20: validation at those
+    tight = load_train_config("gcp_net", tiny_config, {"validation_tp_m": 2.5, "validation_fp_m": 8.0})
+    model = build_model(mined)
+    sequences = open_datasets(list(mined.validation), options=mined.source_options(validation=True))
+    cache = PreparedCache(cache_dir, model)
+    d = describe_sequence(model, cache, sequences[0])
+    revisits = []
+    for config, (tp, fp) in ((mined, (4.0, 20.0)), (tight, (2.5, 8.0))):
+        r = loop_closure_pr(d, sequences[0].positions, sequences[0].stamps_ns, config.validation_window_s, tp, fp)
+        figures = validate(model, cache, sequences, config)
+        assert figures["val_recall_at_1"] == pytest.approx(r.recall_at_1)
+        assert figures["val_f1_max"] == pytest.approx(r.f1_max)
+        revisits.append(r.revisits)
+    assert revisits[0] > revisits[1] > 0  # the radius decides which scans count as revisits
+    with pytest.raises(ConfigError, match="validation_tp_m < validation_fp_m"):
+        load_train_config("gcp_net", tiny_config, {"validation_tp_m": 30.0})
+
+
 def test_train_validating_at_one_view_calibrates_the_kept_checkpoint_for_the_nodes_views_and_logs_each_step(
         tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from lpr_core.detector import distance_threshold

@@ -41,6 +41,9 @@ class TrainConfig:
     patience: int = 0  # stop when this many validated epochs in a row did not beat the best one (0: run all epochs)
     num_threads: int = 2
     validation_window_s: float = 10.0  # loop-closure validation: matches older than this
+    validation_tp_m: float = 0.0  # validation: a top-1 within this is a true loop (0: positive_m, as mined)
+    validation_fp_m: float = 0.0  # ... and one beyond this a false one (0: negative_m). lpr eval scores 3 m / 20 m
+    # (LoGG3D-Net); validating at a positive_m of 4 m cannot see a top-1 3-4 m off, which that protocol counts a miss
     validation_yaw_views: int = 0  # validate each epoch at this many views (0: the node's yaw_views); when it differs,
     # the kept checkpoint is calibrated for the node's count at the end (one validation instead of one an epoch)
     train_yaw_views: int = 1  # embed each training scan as the node does with yaw_views V: the sum of V copies turned
@@ -74,6 +77,14 @@ class TrainConfig:
             raise ConfigError(f"batch_size must be >= 2 and epochs >= 1 (got {self.batch_size}, {self.epochs})")
         if not 0 < self.positive_m < self.negative_m:
             raise ConfigError(f"need 0 < positive_m < negative_m (got {self.positive_m}, {self.negative_m})")
+        if self.validation_tp_m < 0 or self.validation_fp_m < 0 or not 0 < self.validation_radii[0] < self.validation_radii[1]:
+            raise ConfigError(f"need 0 < validation_tp_m < validation_fp_m (0: positive_m, negative_m), got "
+                              f"{self.validation_tp_m}, {self.validation_fp_m}")
+
+    @property
+    def validation_radii(self) -> tuple[float, float]:
+        """Validation's true-loop and false-loop distances (m)."""
+        return self.validation_tp_m or self.positive_m, self.validation_fp_m or self.negative_m
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> TrainConfig:

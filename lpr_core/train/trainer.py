@@ -96,11 +96,12 @@ def describe_sequence(model: DescriptorModel, cache: PreparedCache, sequence: Pl
 
 def validate(model: TorchDescriptorModel, cache: PreparedCache, sequences: list[PlaceSequence],
              config: TrainConfig) -> dict[str, float]:
-    """Loop-closure figures on the held-out sequences (mean over them): recall@1 of revisits, F1max, threshold."""
+    """Loop-closure figures on the held-out sequences (mean over them): recall@1 of revisits, F1max, threshold; true
+    and false loops by config.validation_radii."""
     figures = []
     for seq in sequences:
         d = describe_sequence(model, cache, seq)
-        r = loop_closure_pr(d, seq.positions, seq.stamps_ns, config.validation_window_s, config.positive_m, config.negative_m)
+        r = loop_closure_pr(d, seq.positions, seq.stamps_ns, config.validation_window_s, *config.validation_radii)
         if r.revisits:
             figures.append((r.recall_at_1, r.f1_max, r.threshold_at_f1_max))
     if not figures:
