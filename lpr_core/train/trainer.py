@@ -39,7 +39,7 @@ from lpr_core.errors import ConfigError
 from lpr_core.eval.metrics import loop_closure_pr
 from lpr_core.files import atomic_write, atomic_write_text
 from lpr_core.models import DescriptorModel, load_model
-from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel, file_digest
+from lpr_core.models.torch_model import AUTO_VIEW_CHOICES, AUTO_VIEWS, TorchDescriptorModel
 from lpr_core.preprocess import PreparedScan
 from lpr_core.train.augment import augment
 from lpr_core.train.config import TrainConfig
@@ -123,7 +123,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, params_file: str | None =
     started = time.monotonic()
     source = commit()  # the code this run started from: later commits while it trains are not what it ran
     model = build_model(config, params_file, init)
-    initial = {"path": str(init), "sha256": file_digest(init)} if init else None
+    initial = {"path": model.weights, "sha256": model.weights_digest()} if init else None  # what load_checkpoint read
     _batchnorm_layers(model, config)  # a misspelt training_batchnorm name fails now, not after preparing the data
     if device != "cpu":
         from lpr_core.models.torch_model import torch_device
